@@ -1,0 +1,204 @@
+"""`edge-app` command line. Each subcommand is a thin wrapper over a library call; bad input
+ends with a one-line reason on stderr and exit status 2."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 640x480, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
+    return w, h
+
+
+def _write_json(path: str | None, obj: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(obj, indent=1))
+        print(f"wrote {path}")
+
+
+def _progress(iterable, total=None, desc="", disable=False):
+    from tqdm import tqdm
+    return tqdm(iterable, total=total, desc=desc, unit="frame", disable=disable, dynamic_ncols=True)
+
+
+# ---------------------------------------------------------------- data
+def cmd_data_info(args) -> int:
+    from .datasets import open_sequence
+    info = open_sequence(args.path).info()
+    if args.json:
+        print(json.dumps(info, indent=1))
+    else:
+        for k, v in info.items():
+            print(f"{k:>16}: {v}")
+    return 0
+
+
+def cmd_data_convert(args) -> int:
+    from .datasets import SequenceWriter, open_sequence
+    from .depth_io import FrameReadError
+    seq = open_sequence(args.src)
+    bad = []
+    with SequenceWriter(args.dst, name=Path(args.src).name, source=f"{seq.format_name}:{args.src}",
+                        rgb_ext=".png" if args.png else ".jpg", overwrite=args.overwrite) as w:
+        for i in _progress(range(len(seq)), desc="convert", disable=args.quiet):
+            try:
+                w.add(seq.read(i))
+            except FrameReadError as e:
+                if args.strict:
+                    raise
+                bad.append(str(e))
+        n = w.header["frames"]
+    print(f"wrote {n} frames ({seq.format_name} -> own) to {args.dst}")
+    for b in bad:
+        print(f"skipped unreadable frame: {b}", file=sys.stderr)
+    return 0
+
+
+# ---------------------------------------------------------------- sim
+def cmd_sim_scene(args) -> int:
+    from sim.scene import generate_scene
+    stats = generate_scene(args.out, seed=args.seed, frames=args.frames, size_wh=args.size,
+                           textures_dir=args.textures, speed=args.speed, noise=not args.no_noise,
+                           progress=not args.quiet, overwrite=args.overwrite)
+    print(f"rendered {stats['frames']} frames in {stats['seconds']:.1f} s "
+          f"({stats['fps_rendered']:.1f} frames/s) to {args.out}")
+    _write_json(args.json, stats)
+    return 0
+
+
+def cmd_sim_replay(args) -> int:
+    from sim.camera import FaultConfig, SimulatedCamera
+    from .datasets import open_sequence
+    cam = SimulatedCamera(open_sequence(args.path), rate=args.rate, speed=args.speed,
+                          faults=FaultConfig.parse(args.faults or ""), seed=args.seed)
+    valid = 0
+    for frame in _progress(cam, total=len(cam), desc="replay", disable=args.quiet):
+        valid += frame.has_valid_pose
+    cam.stats["valid_pose"] = valid
+    for k, v in cam.stats.items():
+        print(f"{k:>20}: {v}")
+    _write_json(args.json, cam.stats)
+    return 0
+
+
+# ---------------------------------------------------------------- eval
+def cmd_eval_depth(args) -> int:
+    from .datasets import open_sequence
+    from .evaluate import depth_result_to_json, evaluate_depth, format_depth_table
+    result = evaluate_depth(open_sequence(args.dataset), args.pred, progress=not args.quiet)
+    print(format_depth_table(result["mean"], title=f"depth: {args.pred} vs {args.dataset}"))
+    _write_json(args.json, depth_result_to_json(result))
+    return 0
+
+
+def cmd_eval_mesh(args) -> int:
+    from .evaluate import format_mesh_table
+    from .metrics import mesh_metrics
+    for p in (args.pred, args.ref):
+        if not Path(p).is_file():
+            raise FileNotFoundError(f"{p}: no such mesh file")
+    m = mesh_metrics(args.pred, args.ref, n_points=args.points, threshold_m=args.threshold)
+    print(format_mesh_table(m))
+    _write_json(args.json, m)
+    return 0
+
+
+# ---------------------------------------------------------------- demo
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+    return run_demo(Path(args.out), seed=args.seed, frames=args.frames, quiet=args.quiet)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="edge-app", description="DoubleTake on the edge: metric depth, "
+                                 "TSDF hints and replay tools.")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def add(parent, name, fn, help_):
+        p = parent.add_parser(name, help=help_, description=help_)
+        p.set_defaults(fn=fn)
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+        return p
+
+    data = sub.add_parser("data", help="inspect and convert recorded datasets").add_subparsers(
+        dest="sub", required=True, metavar="SUBCOMMAND")
+    p = add(data, "info", cmd_data_info, "detect a dataset's format and summarise it")
+    p.add_argument("path")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p = add(data, "convert", cmd_data_convert, "convert any readable dataset to the own recorded format")
+    p.add_argument("src")
+    p.add_argument("dst")
+    p.add_argument("--png", action="store_true", help="lossless PNG colour instead of JPEG q95")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing own-format folder")
+    p.add_argument("--strict", action="store_true", help="stop at the first unreadable frame")
+
+    sim = sub.add_parser("sim", help="synthetic scenes and the simulated camera").add_subparsers(
+        dest="sub", required=True, metavar="SUBCOMMAND")
+    p = add(sim, "scene", cmd_sim_scene, "render a procedural room with a handheld camera path")
+    p.add_argument("out")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=300)
+    p.add_argument("--size", type=_size, default=(640, 480), help="WxH (default 640x480)")
+    p.add_argument("--speed", type=float, default=1.0, help="camera speed factor")
+    p.add_argument("--textures", default=None, help="texture folder (default: shared permissive set)")
+    p.add_argument("--no-noise", action="store_true", help="no sensor noise on colour")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--json", default=None, help="write stats JSON here")
+    p = add(sim, "replay", cmd_sim_replay, "replay a dataset through the simulated camera and "
+            "print what arrived (use --faults to inject faults)")
+    p.add_argument("path")
+    p.add_argument("--rate", choices=["fast", "recorded"], default="fast")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor (recorded rate)")
+    p.add_argument("--faults", default="", help="e.g. drop=0.1,nan_pose=0.05,noise_t=0.01,loss=0.01")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+
+    ev = sub.add_parser("eval", help="score depth maps and meshes").add_subparsers(
+        dest="sub", required=True, metavar="SUBCOMMAND")
+    p = add(ev, "depth", cmd_eval_depth, "depth metrics of predictions against a dataset's ground truth")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--pred", required=True, help="folder of <frame_id>.npy (m) or .png (mm)")
+    p.add_argument("--json", default=None)
+    p = add(ev, "mesh", cmd_eval_mesh, "accuracy / completion / F-score of a mesh against a reference")
+    p.add_argument("--pred", required=True)
+    p.add_argument("--ref", required=True)
+    p.add_argument("--points", type=int, default=200_000, help="points sampled per mesh")
+    p.add_argument("--threshold", type=float, default=0.05, help="precision/recall threshold (m)")
+    p.add_argument("--json", default=None)
+
+    p = add(sub, "demo", cmd_demo, "the demo: render a synthetic room, replay it, score the results")
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--frames", type=int, default=240)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .datasets.base import DatasetError
+    from .depth_io import FrameReadError
+    try:
+        return int(args.fn(args) or 0)
+    except (DatasetError, FrameReadError, FileNotFoundError, ValueError, KeyError, OSError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        print(f"edge-app: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("edge-app: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

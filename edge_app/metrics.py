@@ -1,0 +1,184 @@
+"""Depth and mesh metrics of the benchmark protocol (DESIGN.md §3, "Depth metrics", "Mesh metrics").
+
+Depth (one frame, `depth_metrics`): the prediction is resized with nearest-neighbour interpolation
+to the ground truth's size; valid pixels have finite ground truth strictly inside
+(`min_depth`, `max_depth`) = (0.5 m, 10 m); no scale alignment; everything in float64.
+
+Invalid predictions: a prediction pixel that is <= 0, NaN or +-inf on a valid ground-truth pixel
+is replaced by `INVALID_PRED_DEPTH_M` (1 mm) before scoring. Such pixels therefore count as
+large errors (|g - p| ~ g, log error ~ log(g / 1 mm), never inside a delta threshold) and are
+never silently dropped: a method cannot improve its score by leaving holes. Their number is
+reported per frame as "invalid_pred_pixels".
+
+Delta thresholds are strict (`max(g/p, p/g) < t`), compared in float64. Note that a prediction
+of exactly 1.1 x ground truth gives a ratio that rounds to 1.1 or to its float neighbours, so
+it may fall on either side of the 1.10 threshold pixel by pixel; no tolerance is added (the
+published definition is used unchanged).
+
+Mesh (`mesh_metrics`): points sampled uniformly on both surfaces, nearest-neighbour distances
+both ways with open3d's KD-tree, distances capped at `cap_m` (1 m) for accuracy/completion;
+precision/recall = fractions of points closer than `threshold_m` (5 cm).
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Iterable, Optional
+
+import cv2
+import numpy as np
+
+INVALID_PRED_DEPTH_M = 1e-3
+DELTA_THRESHOLDS = (("a5", 1.05), ("a10", 1.10), ("a25", 1.25))
+DEPTH_KEYS = ("abs_diff", "abs_rel", "sq_rel", "rmse", "log_rmse", "a5", "a10", "a25")
+MESH_KEYS = ("acc", "comp", "chamfer", "prec", "recall", "fscore")
+ASPECT_TOLERANCE = 0.02
+
+
+def resize_nearest(pred_hw: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """`pred_hw` resized to `size_hw` (rows, cols) with cv2 INTER_NEAREST, as float64."""
+    p = np.asarray(pred_hw, dtype=np.float64)
+    h, w = int(size_hw[0]), int(size_hw[1])
+    if p.shape == (h, w):
+        return p
+    return cv2.resize(p, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+def depth_metrics(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5,
+                  max_depth: float = 10.0) -> Optional[dict]:
+    """Depth metrics of one frame, or None when the ground truth has no valid pixel.
+
+    `gt_hw`, `pred_hw`: 2-D arrays in metres (any float dtype, any prediction size with the same
+    aspect ratio as the ground truth within 2 %). Returns floats (metres; a5/a10/a25 in percent
+    0-100) and the ints "valid_pixels" and "invalid_pred_pixels" (see module docstring).
+    """
+    gt = np.asarray(gt_hw, dtype=np.float64)
+    pred = np.asarray(pred_hw)
+    if gt.ndim != 2 or pred.ndim != 2:
+        raise ValueError(f"depth maps must be 2-D, got ground truth {gt.shape} and prediction {pred.shape}")
+    if gt.size == 0 or pred.size == 0:
+        raise ValueError(f"empty depth map: ground truth {gt.shape}, prediction {pred.shape}")
+    gh, gw = gt.shape
+    ph, pw = pred.shape
+    if abs(gw / gh - pw / ph) > ASPECT_TOLERANCE * (gw / gh):
+        raise ValueError(f"prediction {pw}x{ph} does not share the aspect ratio of the ground truth "
+                         f"{gw}x{gh}; cannot resize it to the ground truth's size")
+    p_full = resize_nearest(pred, gt.shape)
+
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth)
+    n = int(np.count_nonzero(valid))
+    if n == 0:
+        return None
+    g = gt[valid]
+    p = p_full[valid]
+    bad = ~np.isfinite(p) | (p <= 0)
+    n_bad = int(np.count_nonzero(bad))
+    if n_bad:
+        p = np.where(bad, INVALID_PRED_DEPTH_M, p)
+
+    diff = g - p
+    ratio = np.maximum(g / p, p / g)
+    out = {
+        "abs_diff": float(np.mean(np.abs(diff))),
+        "abs_rel": float(np.mean(np.abs(diff) / g)),
+        "sq_rel": float(np.mean(diff * diff / g)),
+        "rmse": float(math.sqrt(np.mean(diff * diff))),
+        "log_rmse": float(math.sqrt(np.mean((np.log(g) - np.log(p)) ** 2))),
+    }
+    for key, thr in DELTA_THRESHOLDS:
+        out[key] = float(100.0 * np.count_nonzero(ratio < thr) / n)
+    out["valid_pixels"] = n
+    out["invalid_pred_pixels"] = n_bad
+    return out
+
+
+def mean_metrics(per_frame: Iterable[dict]) -> dict:
+    """Mean over frames of every numeric key (each frame weighs the same, whatever its number of
+    valid pixels), plus "frames" = the number of frames. A "frame_id" key is ignored."""
+    frames = [f for f in per_frame]
+    out: dict = {}
+    if not frames:
+        return {"frames": 0}
+    keys = [k for k in frames[0] if k != "frame_id"]
+    for k in keys:
+        vals = []
+        for f in frames:
+            if k not in f:
+                raise ValueError(f"mean_metrics: key {k!r} missing in some frames")
+            vals.append(f[k])
+        if all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+               for v in vals):
+            out[k] = float(np.mean(np.asarray(vals, dtype=np.float64)))
+    out["frames"] = len(frames)
+    return out
+
+
+# ---------------------------------------------------------------- mesh metrics
+
+def _as_point_cloud(geom, n_points: int, what: str):
+    """An open3d PointCloud from a path, TriangleMesh or PointCloud (meshes are sampled)."""
+    import open3d as o3d
+
+    name = what
+    if isinstance(geom, (str, os.PathLike)):
+        path = Path(geom)
+        name = f"{what} {path}"
+        if not path.is_file():
+            raise ValueError(f"{name}: mesh file missing")
+        mesh = o3d.io.read_triangle_mesh(str(path))
+        if len(mesh.triangles) == 0:
+            # Maybe a point cloud file (PLY with vertices only), or unreadable.
+            pcd = o3d.io.read_point_cloud(str(path))
+            if len(pcd.points) == 0:
+                raise ValueError(f"{name}: unreadable or empty mesh (no triangles, no points)")
+            geom = pcd
+        else:
+            geom = mesh
+    if isinstance(geom, o3d.geometry.TriangleMesh):
+        if len(geom.triangles) == 0 or len(geom.vertices) == 0:
+            raise ValueError(f"{name}: empty mesh (no triangles)")
+        verts = np.asarray(geom.vertices)
+        if not np.all(np.isfinite(verts)):
+            raise ValueError(f"{name}: mesh has non-finite vertices")
+        pcd = geom.sample_points_uniformly(number_of_points=int(n_points))
+        if len(pcd.points) == 0:
+            raise ValueError(f"{name}: mesh has zero surface area, nothing to sample")
+        return pcd
+    if isinstance(geom, o3d.geometry.PointCloud):
+        if len(geom.points) == 0:
+            raise ValueError(f"{name}: empty point cloud")
+        if not np.all(np.isfinite(np.asarray(geom.points))):
+            raise ValueError(f"{name}: point cloud has non-finite points")
+        return geom
+    raise TypeError(f"{what}: expected a path, open3d TriangleMesh or PointCloud, "
+                    f"got {type(geom).__name__}")
+
+
+def mesh_metrics(pred, ref, n_points: int = 200_000, threshold_m: float = 0.05,
+                 cap_m: float = 1.0, seed: int = 0) -> dict:
+    """Accuracy, completion, chamfer (metres) and precision, recall, F-score (fractions 0-1) of
+    a predicted surface against a reference one.
+
+    `pred`, `ref`: mesh file paths (anything open3d reads: PLY, OBJ, ...) or open3d
+    TriangleMesh / PointCloud objects. Meshes are sampled with `n_points` uniform points
+    (open3d's RNG seeded with `seed`, so results are reproducible; pred is sampled first);
+    point clouds are used as they are.
+    """
+    import open3d as o3d
+
+    if n_points <= 0:
+        raise ValueError(f"n_points must be positive, got {n_points}")
+    o3d.utility.random.seed(int(seed))
+    pred_pcd = _as_point_cloud(pred, n_points, "predicted")
+    ref_pcd = _as_point_cloud(ref, n_points, "reference")
+    d_pred = np.asarray(pred_pcd.compute_point_cloud_distance(ref_pcd), dtype=np.float64)
+    d_ref = np.asarray(ref_pcd.compute_point_cloud_distance(pred_pcd), dtype=np.float64)
+    acc = float(np.mean(np.minimum(d_pred, cap_m)))
+    comp = float(np.mean(np.minimum(d_ref, cap_m)))
+    prec = float(np.mean(d_pred < threshold_m))
+    recall = float(np.mean(d_ref < threshold_m))
+    fscore = 0.0 if prec + recall == 0 else 2.0 * prec * recall / (prec + recall)
+    return {"acc": acc, "comp": comp, "chamfer": (acc + comp) / 2.0,
+            "prec": prec, "recall": recall, "fscore": float(fscore)}
