@@ -9,6 +9,7 @@ depth quantisation and pixel rounding.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -24,7 +25,9 @@ from edge_app.depth_io import FrameReadError
 from edge_app.frame import scale_K
 from edge_app.geometry import R_to_quat_xyzw, invert_T, rotation_about, warp_depth
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# ../shared/data beside the checkout; EDGE_APP_SHARED_DATA overrides it (as in conftest.py).
+DATA = Path(os.environ.get("EDGE_APP_SHARED_DATA",
+                          Path(__file__).resolve().parents[1].parent / "shared" / "data"))
 
 # ---------------------------------------------------------------------------------------------
 # Synthetic scene
@@ -126,8 +129,7 @@ def assert_warp_consistent(src, dst) -> None:
     assert res < 0.005, f"frames {src.frame_id}->{dst.frame_id}: median warp residual {res * 1000:.2f} mm"
     # The test can tell conventions apart: the inverse (world-to-camera) reading fails.
     bad, _ = warp_residual(src, dst, invert_poses=True)
-    print(f"warp {src.frame_id}->{dst.frame_id}: {res*1000:.2f} mm, inverse {bad*1000:.1f} mm, overlap {overlap:.0%}")
-    assert bad > 0.0, f"inverse pose convention also fits ({bad * 1000:.1f} mm): test not sensitive"
+    assert bad > 0.02, f"inverse pose convention also fits ({bad * 1000:.1f} mm): test not sensitive"
 
 
 def corrupt(path: Path) -> None:
@@ -355,6 +357,25 @@ def test_scannet_without_depth_keeps_full_colour(tmp_path):
     f = ScanNetSequence(fx["path"]).read(0)
     assert f.size_wh == SN_COLOR_WH and f.depth_hw is None
     np.testing.assert_allclose(f.K_33, SN_K_COLOR, atol=1e-6)
+
+
+def test_scannet_info_txt_instead_of_intrinsic_folder(tmp_path):
+    # The C++ SensReader export: frame-*.color.jpg with _info.txt, no intrinsic/ folder.
+    fx = make_scannet(tmp_path, "flat")
+    for f in (fx["path"] / "intrinsic").iterdir():
+        f.unlink()
+    (fx["path"] / "intrinsic").rmdir()
+    (fx["path"] / "_info.txt").write_text(
+        "m_versionNumber = 4\nm_sensorName = StructureSensor\n"
+        f"m_colorWidth = {SN_COLOR_WH[0]}\nm_colorHeight = {SN_COLOR_WH[1]}\n"
+        f"m_depthWidth = {SN_DEPTH_WH[0]}\nm_depthHeight = {SN_DEPTH_WH[1]}\nm_depthShift = 1000\n"
+        "m_calibrationColorIntrinsic = " + " ".join(map(str, _K44(SN_K_COLOR).ravel())) + "\n"
+        "m_calibrationDepthIntrinsic = " + " ".join(map(str, _K44(SN_K_DEPTH).ravel())) + "\n"
+        "m_frames.size = 8\n")
+    assert detect_format(fx["path"]) is ScanNetSequence  # ahead of 7-Scenes, same file names
+    f = open_sequence(fx["path"]).read(1)
+    np.testing.assert_allclose(f.K_33, SN_K_DEPTH, atol=1e-6)
+    np.testing.assert_allclose(f.depth_hw, fx["depth"][2], atol=1e-6)
 
 
 def test_scannet_errors(tmp_path):

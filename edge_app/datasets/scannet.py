@@ -174,7 +174,7 @@ class ScanNetSequence(SequenceReader):
             return False
         if any(_FLAT.match(p.name) for p in path.glob("frame-*.color.*")):
             return True
-        return (path / "color").is_dir() and ((path / "depth").is_dir() or (path / "pose").is_dir())
+        return (path / "color").is_dir()
 
     def __len__(self) -> int:
         return len(self._ids)
