@@ -1,0 +1,310 @@
+"""Sparse TSDF map on Open3D's VoxelBlockGrid (CPU) with DoubleTake's confidence-weighted fusion,
+and the hint renderer (depth + confidence from the map at a pose).
+
+World frame: the map's world, metres; poses are `world_T_cam` with OpenCV camera axes.
+
+Why a hand-written integrate: Open3D's built-in `integrate` adds weight 1 per observation with no
+cap and ignores extra channels, while DoubleTake needs per-observation confidence
+c = clamp(1 - (d - 0.5)/(d_max - 0.5), 0.25, 1)² (times an optional per-pixel confidence), a
+weight that grows by 0.025·c capped at 1, and the c-weighted running mean of the TSDF. The
+update below runs on whole voxel blocks with numpy (about 5 ms at 256x192 on 2 cores); Open3D
+still does the block allocation, hashing, ray casting and marching cubes.
+
+Half-voxel offset: Open3D's ray cast and marching cubes place a voxel's value at its corner
+(key·res + local)·voxel. The integrate here samples each voxel at exactly that point, so the
+rendered surface agrees with the fused depth (see `tests/test_tsdf_map.py` for the measured bias
+with and without the correction, `sample_offset_vox`).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+
+from .geometry import invert_T
+
+_CPU = o3c.Device("CPU:0")
+BLOCK_NEAR_M = 0.05  # blocks closer to the camera plane than this are not ray cast
+
+
+@dataclass(frozen=True)
+class TsdfConfig:
+    """Fusion parameters (DESIGN.md §3). Distances in metres."""
+
+    voxel_size_m: float = 0.02
+    block_resolution: int = 8
+    trunc_voxels: float = 3.0
+    depth_max_m: float = 3.5        # observations beyond are not fused
+    depth_min_m: float = 0.1
+    weight_step: float = 0.025      # weight added per observation at confidence 1
+    weight_cap: float = 1.0
+    conf_near_m: float = 0.5        # depth at which the depth confidence starts to fall
+    conf_floor: float = 0.25        # depth confidence floor (before squaring)
+    sample_offset_vox: float = 0.5  # where in a voxel its TSDF is sampled (voxels of a block)
+
+    def __post_init__(self) -> None:
+        for name in ("voxel_size_m", "trunc_voxels", "depth_max_m", "weight_step", "weight_cap"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"TsdfConfig.{name} must be a positive number, got {v}")
+        if self.block_resolution not in (4, 8, 16):
+            raise ValueError(f"TsdfConfig.block_resolution must be 4, 8 or 16, got {self.block_resolution}")
+        if not 0 <= self.depth_min_m < self.conf_near_m < self.depth_max_m:
+            raise ValueError("TsdfConfig needs 0 <= depth_min_m < conf_near_m < depth_max_m, got "
+                             f"{self.depth_min_m}, {self.conf_near_m}, {self.depth_max_m}")
+
+    @property
+    def trunc_m(self) -> float:
+        return self.trunc_voxels * self.voxel_size_m
+
+    def depth_confidence(self, depth_m: np.ndarray) -> np.ndarray:
+        """Per-observation confidence of a depth (DESIGN.md §3), float32 in [floor², 1]."""
+        c = 1.0 - (depth_m - np.float32(self.conf_near_m)) * np.float32(1.0 / (self.depth_max_m - self.conf_near_m))
+        c = np.clip(c, np.float32(self.conf_floor), np.float32(1.0))
+        return c * c
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _rotate(pts_n3: np.ndarray, R_33: np.ndarray) -> np.ndarray:
+    """pts @ R.T written out per column: numpy's matmul of tall N x 3 float32 arrays hit a slow
+    BLAS path here (56 ms instead of 1 ms for 270k points)."""
+    return (pts_n3[:, 0:1] * R_33[:, 0] + pts_n3[:, 1:2] * R_33[:, 1] + pts_n3[:, 2:3] * R_33[:, 2]).astype(np.float32)
+
+
+class TsdfMap:
+    """A growing sparse TSDF (voxel blocks allocated where depth is seen)."""
+
+    def __init__(self, config: TsdfConfig = TsdfConfig(), block_count: int = 4096):
+        self.config = config
+        res = config.block_resolution
+        self.vbg = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
+            attr_channels=((1), (1)), voxel_size=config.voxel_size_m, block_resolution=res,
+            block_count=block_count, device=_CPU)
+        i = np.arange(res ** 3)
+        # Open3D's voxel order inside a block: x fastest, then y, then z.
+        local = np.stack([i % res, (i // res) % res, i // (res * res)], axis=1).astype(np.float32)
+        self._local_m = (local + np.float32(config.sample_offset_vox)) * np.float32(config.voxel_size_m)
+        self.frames_integrated = 0
+
+    # ------------------------------------------------------------------ state
+    @property
+    def num_blocks(self) -> int:
+        return int(self.vbg.hashmap().size())
+
+    def _views(self) -> tuple[np.ndarray, np.ndarray]:
+        """numpy views (capacity x res³) on the tsdf and weight buffers (shared memory)."""
+        n = self.config.block_resolution ** 3
+        tsdf = self.vbg.attribute("tsdf").numpy().reshape(-1, n)
+        weight = self.vbg.attribute("weight").numpy().reshape(-1, n)
+        return tsdf, weight
+
+    def block_keys_and_indices(self) -> tuple[np.ndarray, np.ndarray]:
+        """Active block keys (N,3 int32, block units) and their buffer indices (N, int64)."""
+        hm = self.vbg.hashmap()
+        buf = hm.active_buf_indices().numpy().astype(np.int64)
+        keys = hm.key_tensor().numpy()[buf].astype(np.int32)
+        return keys, buf
+
+    def to_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keys N,3 int32, tsdf N,res³ float32, weight N,res³ float32), sorted by key."""
+        keys, buf = self.block_keys_and_indices()
+        order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
+        keys, buf = keys[order], buf[order]
+        tsdf, weight = self._views()
+        return keys, tsdf[buf].copy(), weight[buf].copy()
+
+    @classmethod
+    def from_arrays(cls, config: TsdfConfig, keys: np.ndarray, tsdf: np.ndarray,
+                    weight: np.ndarray) -> "TsdfMap":
+        n = config.block_resolution ** 3
+        if keys.ndim != 2 or keys.shape[1] != 3 or tsdf.shape != (len(keys), n) or weight.shape != (len(keys), n):
+            raise ValueError(f"map arrays do not fit together: keys {keys.shape}, tsdf {tsdf.shape}, "
+                             f"weight {weight.shape} (block resolution {config.block_resolution})")
+        m = cls(config, block_count=max(1024, int(len(keys) * 1.3)))
+        if len(keys):
+            buf = m._activate(keys.astype(np.int32))
+            t, w = m._views()
+            t[buf] = tsdf
+            w[buf] = weight
+        return m
+
+    def _activate(self, keys_n3: np.ndarray) -> np.ndarray:
+        """Buffer indices of the blocks `keys_n3`, allocating missing ones. Open3D leaves a new
+        block's memory uninitialised (garbage or NaN, which can make its ray cast spin forever),
+        so new blocks are zeroed here: weight 0 = never observed."""
+        hm = self.vbg.hashmap()
+        kt = o3c.Tensor(np.ascontiguousarray(keys_n3, dtype=np.int32))
+        new_buf, new_mask = hm.activate(kt)
+        new_buf = new_buf.numpy().astype(np.int64)[new_mask.numpy().astype(bool)]
+        if len(new_buf):
+            tsdf, weight = self._views()
+            tsdf[new_buf] = 0
+            weight[new_buf] = 0
+        buf, found = hm.find(kt)
+        if not found.numpy().all():
+            raise MemoryError("TSDF hash map could not allocate blocks")
+        return buf.numpy().astype(np.int64)
+
+    # ------------------------------------------------------------------ fusion
+    def integrate(self, depth_hw: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray,
+                  confidence_hw: Optional[np.ndarray] = None) -> int:
+        """Fuse one depth map (float32 metres, 0 = none; K for its size; camera-to-world pose).
+        `confidence_hw` (0..1, same size) multiplies each observation's confidence.
+        Returns the number of voxels updated."""
+        cfg = self.config
+        depth = np.ascontiguousarray(depth_hw, dtype=np.float32)
+        if depth.ndim != 2:
+            raise ValueError(f"depth must be HxW, got shape {depth.shape}")
+        if not np.all(np.isfinite(world_T_cam)):
+            raise ValueError("integrate: pose is not finite")
+        h, w = depth.shape
+        depth = np.where(np.isfinite(depth) & (depth >= cfg.depth_min_m) & (depth <= cfg.depth_max_m),
+                         depth, np.float32(0))
+        if confidence_hw is not None:
+            conf = np.asarray(confidence_hw, dtype=np.float32)
+            if conf.shape != depth.shape:
+                raise ValueError(f"confidence {conf.shape} does not match depth {depth.shape}")
+            conf = np.clip(np.nan_to_num(conf), 0, 1)
+        cam_T_world = invert_T(np.asarray(world_T_cam, dtype=np.float64))
+        blocks = self.vbg.compute_unique_block_coordinates(
+            o3d.t.geometry.Image(o3c.Tensor(depth)), o3c.Tensor(np.asarray(K_33, dtype=np.float64)),
+            o3c.Tensor(cam_T_world), 1.0, cfg.depth_max_m, cfg.trunc_voxels)
+        if blocks.shape[0] == 0:
+            self.frames_integrated += 1
+            return 0
+        keys = blocks.numpy().astype(np.float32)
+        buf = self._activate(blocks.numpy())
+        # camera-frame coordinates of every voxel of the touched blocks: B x res³ per axis
+        R = cam_T_world[:3, :3].astype(np.float32)
+        base = _rotate(keys * np.float32(cfg.block_resolution * cfg.voxel_size_m), R) \
+            + cam_T_world[:3, 3].astype(np.float32)
+        off = _rotate(self._local_m, R)
+        x = base[:, 0:1] + off[None, :, 0]
+        y = base[:, 1:2] + off[None, :, 1]
+        z = base[:, 2:3] + off[None, :, 2]
+        zi = np.float32(1.0) / np.maximum(z, np.float32(1e-3))
+        u = x * zi * np.float32(K_33[0, 0]) + np.float32(K_33[0, 2] + 0.5)
+        v = y * zi * np.float32(K_33[1, 1]) + np.float32(K_33[1, 2] + 0.5)
+        ok = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        pix = np.where(ok, v.astype(np.int32) * w + u.astype(np.int32), 0)
+        d = depth.reshape(-1).take(pix)
+        sdf = d - z
+        trunc = np.float32(cfg.trunc_m)
+        ok &= (d > 0) & (sdf >= -trunc)
+        obs = np.minimum(np.float32(1.0), sdf / trunc)
+        c = cfg.depth_confidence(d)
+        if confidence_hw is not None:
+            c = c * conf.reshape(-1).take(pix)
+        w_obs = np.where(ok, np.float32(cfg.weight_step) * c, np.float32(0))
+        tsdf, weight = self._views()
+        t_old = tsdf[buf]
+        w_old = weight[buf]
+        w_sum = w_old + w_obs
+        upd = ok & (w_obs > 0)
+        tsdf[buf] = np.where(upd, (t_old * w_old + obs * w_obs) / np.where(upd, w_sum, 1), t_old)
+        weight[buf] = np.minimum(np.float32(cfg.weight_cap), w_sum)
+        self.frames_integrated += 1
+        return int(np.count_nonzero(upd))
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, K_33: np.ndarray, world_T_cam: np.ndarray, size_wh: tuple[int, int] = (256, 192),
+               min_confidence: float = 0.0, depth_max_m: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+        """Depth hint (float32 metres, 0 where nothing) and confidence (the voxel weight at the
+        rendered point, trilinear, 0 where nothing) seen from `world_T_cam` with `K_33` for
+        `size_wh`. Pixels with confidence below `min_confidence` get no hint (0, 0)."""
+        w, h = size_wh
+        if self.num_blocks == 0:
+            return np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+        cam_T_world = invert_T(np.asarray(world_T_cam, dtype=np.float64))
+        blocks = self._frustum_blocks(K_33, cam_T_world, size_wh, depth_max_m)
+        if len(blocks) == 0:
+            return np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+        result = self.vbg.ray_cast(
+            block_coords=o3c.Tensor(blocks), intrinsic=o3c.Tensor(np.asarray(K_33, dtype=np.float64)),
+            extrinsic=o3c.Tensor(cam_T_world), width=w, height=h,
+            render_attributes=["depth", "index", "interp_ratio"], depth_scale=1.0,
+            depth_min=self.config.depth_min_m, depth_max=depth_max_m, weight_threshold=1e-6,
+            trunc_voxel_multiplier=self.config.trunc_voxels, range_map_down_factor=8)
+        depth = result["depth"].numpy().reshape(h, w).astype(np.float32)
+        index = result["index"].numpy().reshape(h, w, 8)
+        ratio = result["interp_ratio"].numpy().reshape(h, w, 8)
+        weight_flat = self.vbg.attribute("weight").numpy().reshape(-1)
+        conf = (weight_flat.take(index.astype(np.int64)) * ratio).sum(-1).astype(np.float32)
+        hit = (depth > 0) & np.isfinite(depth)
+        conf[~hit] = 0
+        depth[~hit] = 0
+        if min_confidence > 0:
+            low = conf < min_confidence
+            depth[low] = 0
+            conf[low] = 0
+        return depth, conf
+
+    def _frustum_blocks(self, K_33: np.ndarray, cam_T_world: np.ndarray, size_wh: tuple[int, int],
+                        depth_max_m: float) -> np.ndarray:
+        """Keys (M,3 int32) of the blocks that lie wholly in front of the camera (nearest corner
+        beyond `BLOCK_NEAR_M`) and whose projection overlaps the image.
+
+        Why: Open3D's ray cast projects every block it is given into a range map; a block
+        straddling the camera plane projects to enormous pixel ranges and the call can then run
+        for minutes (seen on the 7-Scenes dev map). Culling also halves the render time."""
+        cfg = self.config
+        keys, _ = self.block_keys_and_indices()
+        bs = cfg.block_resolution * cfg.voxel_size_m
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64) * bs
+        R, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
+        base = keys.astype(np.float64) * bs @ R.T + t                       # B,3 (small: plain matmul is fine)
+        pts = base[:, None, :] + (corners @ R.T)[None]                      # B,8,3
+        z = pts[..., 2]
+        front = (z.min(1) > BLOCK_NEAR_M) & (z.min(1) < depth_max_m)
+        zc = np.maximum(z, BLOCK_NEAR_M)
+        u = pts[..., 0] / zc * K_33[0, 0] + K_33[0, 2]
+        v = pts[..., 1] / zc * K_33[1, 1] + K_33[1, 2]
+        w, h = size_wh
+        inside = (u.max(1) >= 0) & (u.min(1) < w) & (v.max(1) >= 0) & (v.min(1) < h)
+        return np.ascontiguousarray(keys[front & inside], dtype=np.int32)
+
+    # ------------------------------------------------------------------ surfaces
+    def extract_mesh(self, weight_threshold: float = 1e-6, colour_by_confidence: bool = False
+                     ) -> o3d.geometry.TriangleMesh:
+        """Marching-cubes surface (legacy TriangleMesh, metres, world frame); optionally each
+        vertex coloured by the fused weight (confidence) at it, dark = low."""
+        if self.num_blocks == 0:
+            return o3d.geometry.TriangleMesh()
+        mesh = self.vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
+        if colour_by_confidence and len(mesh.vertices):
+            conf = self.sample_weight(np.asarray(mesh.vertices))
+            import cv2
+            lut = cv2.applyColorMap(np.clip(conf * 255, 0, 255).astype(np.uint8)[:, None], cv2.COLORMAP_VIRIDIS)
+            mesh.vertex_colors = o3d.utility.Vector3dVector(lut[:, 0, ::-1] / 255.0)
+        return mesh
+
+    def sample_weight(self, pts_world_n3: np.ndarray) -> np.ndarray:
+        """Nearest-voxel weight (0..1) at world points; 0 where no block is allocated."""
+        cfg = self.config
+        res = cfg.block_resolution
+        vox = np.rint(np.asarray(pts_world_n3) / cfg.voxel_size_m - cfg.sample_offset_vox).astype(np.int64)
+        keys = np.floor_divide(vox, res)
+        local = vox - keys * res
+        hm = self.vbg.hashmap()
+        buf, found = hm.find(o3c.Tensor(keys.astype(np.int32)))
+        buf = buf.numpy().astype(np.int64)
+        found = found.numpy().astype(bool)
+        flat = local[:, 0] + local[:, 1] * res + local[:, 2] * res * res
+        _, weight = self._views()
+        out = np.zeros(len(vox), np.float32)
+        out[found] = weight[buf[found], flat[found]]
+        return out
+
+    def sample_points(self, n_points: int = 200_000, seed: int = 0) -> o3d.geometry.PointCloud:
+        """Points sampled uniformly on the extracted surface (for mesh metrics)."""
+        mesh = self.extract_mesh()
+        if len(mesh.triangles) == 0:
+            return o3d.geometry.PointCloud()
+        o3d.utility.random.seed(seed)
+        return mesh.sample_points_uniformly(number_of_points=n_points)
