@@ -28,6 +28,7 @@ from .geometry import invert_T
 
 _CPU = o3c.Device("CPU:0")
 BLOCK_NEAR_M = 0.05  # blocks closer to the camera plane than this are not ray cast
+RANGE_MAP_DOWN = 8   # Open3D ray-cast range map: 1 pixel per 8x8 image pixels
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,7 @@ class TsdfMap:
         local = np.stack([i % res, (i // res) % res, i // (res * res)], axis=1).astype(np.float32)
         self._local_m = (local + np.float32(config.sample_offset_vox)) * np.float32(config.voxel_size_m)
         self.frames_integrated = 0
+        self._fragment_capacity = 0  # what Open3D's ray-cast fragment buffer is known to hold
 
     # ------------------------------------------------------------------ state
     @property
@@ -171,6 +173,9 @@ class TsdfMap:
             if conf.shape != depth.shape:
                 raise ValueError(f"confidence {conf.shape} does not match depth {depth.shape}")
             conf = np.clip(np.nan_to_num(conf), 0, 1)
+        if not depth.any():
+            self.frames_integrated += 1
+            return 0
         cam_T_world = invert_T(np.asarray(world_T_cam, dtype=np.float64))
         blocks = self.vbg.compute_unique_block_coordinates(
             o3d.t.geometry.Image(o3c.Tensor(depth)), o3c.Tensor(np.asarray(K_33, dtype=np.float64)),
@@ -222,15 +227,25 @@ class TsdfMap:
         if self.num_blocks == 0:
             return np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
         cam_T_world = invert_T(np.asarray(world_T_cam, dtype=np.float64))
-        blocks = self._frustum_blocks(K_33, cam_T_world, size_wh, depth_max_m)
+        blocks, fragments = self._frustum_blocks(K_33, cam_T_world, size_wh, depth_max_m)
         if len(blocks) == 0:
             return np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
-        result = self.vbg.ray_cast(
-            block_coords=o3c.Tensor(blocks), intrinsic=o3c.Tensor(np.asarray(K_33, dtype=np.float64)),
-            extrinsic=o3c.Tensor(cam_T_world), width=w, height=h,
-            render_attributes=["depth", "index", "interp_ratio"], depth_scale=1.0,
-            depth_min=self.config.depth_min_m, depth_max=depth_max_m, weight_threshold=1e-6,
-            trunc_voxel_multiplier=self.config.trunc_voxels, range_map_down_factor=8)
+
+        def cast(keys_m3: np.ndarray, attrs: list[str]):
+            return self.vbg.ray_cast(
+                block_coords=o3c.Tensor(keys_m3), intrinsic=o3c.Tensor(np.asarray(K_33, dtype=np.float64)),
+                extrinsic=o3c.Tensor(cam_T_world), width=w, height=h, render_attributes=attrs,
+                depth_scale=1.0, depth_min=self.config.depth_min_m, depth_max=depth_max_m,
+                weight_threshold=1e-6, trunc_voxel_multiplier=self.config.trunc_voxels,
+                range_map_down_factor=RANGE_MAP_DOWN)
+
+        if fragments > self._fragment_capacity:
+            # Open3D's ray cast keeps a buffer of range-map fragments and, when a call needs more
+            # than it holds, grows it but returns that call's image empty or in part. Grow it
+            # ahead of need with a throw-away cast over the blocks listed three times.
+            cast(np.concatenate([blocks] * 3), ["depth"])
+            self._fragment_capacity = 3 * fragments
+        result = cast(blocks, ["depth", "index", "interp_ratio"])
         depth = result["depth"].numpy().reshape(h, w).astype(np.float32)
         index = result["index"].numpy().reshape(h, w, 8)
         ratio = result["interp_ratio"].numpy().reshape(h, w, 8)
@@ -246,9 +261,10 @@ class TsdfMap:
         return depth, conf
 
     def _frustum_blocks(self, K_33: np.ndarray, cam_T_world: np.ndarray, size_wh: tuple[int, int],
-                        depth_max_m: float) -> np.ndarray:
+                        depth_max_m: float) -> tuple[np.ndarray, int]:
         """Keys (M,3 int32) of the blocks that lie wholly in front of the camera (nearest corner
-        beyond `BLOCK_NEAR_M`) and whose projection overlaps the image.
+        beyond `BLOCK_NEAR_M`) and whose projection overlaps the image, and an upper estimate
+        of the range-map fragments (16x16 range-map pixels) Open3D's ray cast will need.
 
         Why: Open3D's ray cast projects every block it is given into a range map; a block
         straddling the camera plane projects to enormous pixel ranges and the call can then run
@@ -267,7 +283,11 @@ class TsdfMap:
         v = pts[..., 1] / zc * K_33[1, 1] + K_33[1, 2]
         w, h = size_wh
         inside = (u.max(1) >= 0) & (u.min(1) < w) & (v.max(1) >= 0) & (v.min(1) < h)
-        return np.ascontiguousarray(keys[front & inside], dtype=np.int32)
+        keep = front & inside
+        span_u = (np.clip(u.max(1), 0, w) - np.clip(u.min(1), 0, w))[keep] / RANGE_MAP_DOWN
+        span_v = (np.clip(v.max(1), 0, h) - np.clip(v.min(1), 0, h))[keep] / RANGE_MAP_DOWN
+        fragments = int((np.ceil((span_u + 2) / 16) * np.ceil((span_v + 2) / 16)).sum())
+        return np.ascontiguousarray(keys[keep], dtype=np.int32), fragments
 
     # ------------------------------------------------------------------ surfaces
     def extract_mesh(self, weight_threshold: float = 1e-6, colour_by_confidence: bool = False
@@ -277,6 +297,9 @@ class TsdfMap:
         if self.num_blocks == 0:
             return o3d.geometry.TriangleMesh()
         mesh = self.vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
+        # marching cubes puts a voxel's value at its corner; ours was sampled `sample_offset_vox`
+        # into the voxel (where the ray cast reads it)
+        mesh.translate(np.full(3, self.config.sample_offset_vox * self.config.voxel_size_m))
         if colour_by_confidence and len(mesh.vertices):
             conf = self.sample_weight(np.asarray(mesh.vertices))
             import cv2

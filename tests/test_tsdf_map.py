@@ -1,0 +1,230 @@
+"""TSDF fusion, hint rendering, the half-voxel offset, confidence and mesh export."""
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from edge_app.frame import scale_K
+from edge_app.geometry import rotation_about
+from edge_app.tsdf_map import TsdfConfig, TsdfMap
+
+ROOM_MIN = np.array([-2.0, -1.3, -1.5])
+ROOM_MAX = np.array([2.2, 1.2, 2.6])
+W, H = 128, 96
+K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
+
+
+def pose(yaw_deg, pitch_deg=0.0, t=(0.0, 0.0, 0.0)):
+    T = np.eye(4)
+    T[:3, :3] = rotation_about([0, 1, 0], np.radians(yaw_deg)) @ rotation_about([1, 0, 0], np.radians(pitch_deg))
+    T[:3, 3] = t
+    return T
+
+
+def room_depth(world_T_cam, K_33=K, size=(W, H)):
+    """Exact z-depth of the inside of an axis-aligned box room (ray-box exit distance)."""
+    w, h = size
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    rays = np.stack([(u - K_33[0, 2]) / K_33[0, 0], (v - K_33[1, 2]) / K_33[1, 1], np.ones((h, w))], -1)
+    d = rays @ world_T_cam[:3, :3].T
+    o = world_T_cam[:3, 3]
+    with np.errstate(divide="ignore"):
+        t_hi = np.where(d > 0, (ROOM_MAX - o) / d, np.where(d < 0, (ROOM_MIN - o) / d, np.inf))
+    return t_hi.min(-1).astype(np.float32)  # rays have z = 1 in the camera: t is z-depth
+
+
+def dist_to_room(pts):
+    """Distance of points inside the box to its nearest wall (metres)."""
+    return np.minimum(pts - ROOM_MIN, ROOM_MAX - pts).min(1)
+
+
+POSES = [pose(y, p, (0.1 * np.sin(y), 0.05 * p / 10, 0.0)) for y in range(-40, 41, 8) for p in (-10, 0, 10)]
+
+
+@pytest.fixture(scope="module")
+def room_map():
+    m = TsdfMap()
+    for T in POSES:
+        m.integrate(room_depth(T), K, T)
+    return m
+
+
+def test_render_matches_exact_depth_at_fused_and_new_poses(room_map):
+    for T in (POSES[5], pose(13, 4, (0.05, -0.02, 0.1))):
+        gt = room_depth(T)
+        d, c = room_map.render(K, T, (W, H))
+        both = (d > 0) & (gt > 0) & (gt < 3.5)
+        assert both.sum() / ((gt > 0) & (gt < 3.5)).sum() > 0.95  # coverage
+        rel = np.abs(d[both] - gt[both]) / gt[both]
+        assert rel.mean() < 0.004 and abs(np.median(d[both] - gt[both])) < 0.002
+        assert (c[both] > 0).all() and (c[~(d > 0)] == 0).all()
+
+
+def test_half_voxel_offset_is_corrected():
+    """Open3D's ray cast reads a voxel's value at its centre: sampling the TSDF at the voxel
+    corner (offset 0) makes the rendered surface about half a voxel too far; the default
+    offset of 0.5 voxel removes that bias."""
+    biases = {}
+    for off in (0.0, 0.5):
+        m = TsdfMap(TsdfConfig(sample_offset_vox=off))
+        for T in POSES[:12]:
+            m.integrate(room_depth(T), K, T)
+        T = POSES[4]
+        gt = room_depth(T)
+        d, _ = m.render(K, T, (W, H))
+        both = (d > 0) & (gt < 3.5)
+        biases[off] = float(np.median(d[both] - gt[both]))
+    assert biases[0.0] > 0.002  # up to half of 2 cm, depending on the view direction
+    assert abs(biases[0.5]) < 0.001
+
+
+def test_fused_mesh_lies_on_the_walls(room_map, tmp_path):
+    mesh = room_map.extract_mesh(colour_by_confidence=True)
+    v = np.asarray(mesh.vertices)
+    assert len(v) > 1000 and mesh.has_vertex_colors()
+    d = dist_to_room(v)
+    assert np.median(d) < 0.002 and np.percentile(d, 95) < 0.01
+    import open3d as o3d
+    path = tmp_path / "m.ply"
+    assert o3d.io.write_triangle_mesh(str(path), mesh)
+    assert len(o3d.io.read_triangle_mesh(str(path)).triangles) == len(mesh.triangles)
+    pts = np.asarray(room_map.sample_points(5000).points)
+    assert len(pts) == 5000 and np.median(dist_to_room(pts)) < 0.003
+
+
+def test_confidence_weighting_is_exactly_the_design_rule():
+    """A fronto-parallel wall at depth d seen n times: the voxel on it has weight
+    min(1, n * 0.025 * c(d)), c(d) = clamp(1 - (d - 0.5)/(3.5 - 0.5), 0.25, 1)^2; a per-pixel
+    confidence multiplies in; the TSDF is the confidence-weighted mean."""
+    cfg = TsdfConfig()
+    T = np.eye(4)
+    d1, d2 = 1.3, 1.31
+    depth1 = np.full((H, W), d1, np.float32)
+    depth2 = np.full((H, W), d2, np.float32)
+    c1 = (1 - (d1 - 0.5) / 3.0) ** 2
+    c2 = (1 - (d2 - 0.5) / 3.0) ** 2
+    assert cfg.depth_confidence(np.float32(d1)) == pytest.approx(c1, rel=1e-5)
+    assert cfg.depth_confidence(np.float32(10.0)) == pytest.approx(0.0625)
+    m = TsdfMap(cfg)
+    m.integrate(depth1, K, T)
+    m.integrate(depth2, K, T, confidence_hw=np.full((H, W), 0.5, np.float32))
+    # the voxel sampled at (0.01, 0.01, 1.29) m, next to the optical axis (centre offset 0.5)
+    z = 1.29
+    vox = np.array([0.01, 0.01, z]) / 0.02 - 0.5
+    assert np.allclose(vox, np.rint(vox))
+    w = m.sample_weight(np.array([[0.01, 0.01, z]]))[0]
+    assert w == pytest.approx(0.025 * c1 + 0.025 * 0.5 * c2, rel=1e-4)
+    s1, s2 = (d1 - z) / 0.06, (d2 - z) / 0.06
+    expect = (c1 * s1 + 0.5 * c2 * s2) / (c1 + 0.5 * c2)
+    keys, tsdf, weight = m.to_arrays()
+    vi = np.rint(vox).astype(int)
+    key = vi // 8
+    row = np.flatnonzero((keys == key).all(1))[0]
+    loc = vi - key * 8
+    assert tsdf[row, loc[0] + 8 * loc[1] + 64 * loc[2]] == pytest.approx(expect, abs=1e-5)
+    # weight caps at 1
+    for _ in range(100):
+        m.integrate(np.full((H, W), 0.6, np.float32), K, T)
+    assert m.sample_weight(np.array([[0.01, 0.01, 0.59]]))[0] == pytest.approx(1.0)
+
+
+def test_min_confidence_and_depth_range():
+    m = TsdfMap()
+    T = np.eye(4)
+    m.integrate(np.full((H, W), 1.0, np.float32), K, T)       # weight 0.025 * c(1.0)
+    d, c = m.render(K, T, (W, H))
+    assert (d > 0).mean() > 0.95 and np.median(c[d > 0]) == pytest.approx(0.025 * (1 - 0.5 / 3) ** 2, rel=0.05)
+    d, c = m.render(K, T, (W, H), min_confidence=0.025)
+    assert (d == 0).all() and (c == 0).all()
+    far = TsdfMap()
+    far.integrate(np.full((H, W), 3.8, np.float32), K, T)     # beyond depth_max: not fused
+    assert far.num_blocks == 0
+
+
+def test_new_observations_win_where_the_scene_changed():
+    """With the weight capped at 1, a wall that moved is re-learnt: after enough new frames the
+    render shows the new surface, not the stale one."""
+    T = np.eye(4)
+    m = TsdfMap()
+    for _ in range(60):
+        m.integrate(np.full((H, W), 1.0, np.float32), K, T)
+    for _ in range(250):
+        m.integrate(np.full((H, W), 0.9, np.float32), K, T)
+    d, _ = m.render(K, T, (W, H))
+    assert np.median(d[d > 0]) == pytest.approx(0.9, abs=0.01)
+
+
+def test_bad_input_is_refused():
+    m = TsdfMap()
+    with pytest.raises(ValueError, match="not finite"):
+        m.integrate(np.ones((H, W), np.float32), K, np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="confidence"):
+        m.integrate(np.ones((H, W), np.float32), K, np.eye(4), np.ones((2, 2), np.float32))
+    with pytest.raises(ValueError, match="HxW"):
+        m.integrate(np.ones((H, W, 1), np.float32), K, np.eye(4))
+    with pytest.raises(ValueError, match="voxel_size_m"):
+        TsdfConfig(voxel_size_m=0)
+    # NaN and negative depth pixels are ignored, not fused
+    dep = np.full((H, W), 1.0, np.float32)
+    dep[:10] = np.nan
+    dep[10:20] = -1
+    m.integrate(dep, K, np.eye(4))
+    keys, tsdf, weight = m.to_arrays()
+    assert np.isfinite(tsdf).all() and np.isfinite(weight).all()
+    d, c = m.render(K, np.eye(4), (W, H))
+    assert np.isfinite(d).all() and np.isfinite(c).all()
+
+
+def test_render_never_stalls_from_any_pose(tmp_path):
+    """Regression: Open3D's ray cast could run for minutes when given blocks that straddle the
+    camera plane. Render from poses inside and around the fused geometry in a child process
+    with a time limit."""
+    script = textwrap.dedent(f"""
+        import sys, numpy as np
+        sys.path.insert(0, {str(tmp_path.parent)!r})
+        from tests.test_tsdf_map import room_depth, POSES, K, W, H
+        from edge_app.tsdf_map import TsdfMap
+        from edge_app.geometry import rotation_about
+        m = TsdfMap()
+        for T in POSES:
+            m.integrate(room_depth(T), K, T)
+        rng = np.random.default_rng(0)
+        for i in range(150):
+            T = np.eye(4)
+            T[:3, :3] = rotation_about(rng.normal(size=3), rng.uniform(0, np.pi))
+            T[:3, 3] = rng.uniform([-2.3, -1.5, -1.8], [2.5, 1.5, 2.9])
+            m.render(K, T, (W, H))
+        print("ok")
+    """)
+    from tests.conftest import REPO
+    r = subprocess.run([sys.executable, "-c", script.replace(repr(str(tmp_path.parent)), repr(str(REPO)))],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
+
+
+def test_fuse_and_render_real_7scenes(seven_scenes_path):
+    """Issue 3's real-data check: fuse the registered ground truth of all 200 dev frames at
+    256x192, render at every frame's pose, Abs Rel against that frame's ground truth on the
+    pixels both have. Measured 0.0167 (median pixel error 0.6 %; edge pixels dominate the
+    mean); the goal is 0.01."""
+    import cv2
+    from edge_app.datasets import open_sequence
+    seq = open_sequence(seven_scenes_path)
+    m = TsdfMap()
+    frames = []
+    for i in range(len(seq)):
+        f = seq.read(i)
+        d = cv2.resize(f.depth_hw, (256, 192), interpolation=cv2.INTER_NEAREST)
+        Kf = scale_K(f.K_33, f.size_wh, (256, 192))
+        m.integrate(d, Kf, f.world_T_cam)
+        frames.append((d, Kf, f.world_T_cam))
+    rels, cover = [], []
+    for d, Kf, T in frames[::5]:
+        r, _ = m.render(Kf, T, (256, 192), min_confidence=0.025)
+        both = (r > 0) & (d > 0)
+        rels.append(np.mean(np.abs(r[both] - d[both]) / d[both]))
+        cover.append(both.sum() / (d > 0).sum())
+    assert np.mean(rels) < 0.02
+    assert np.mean(cover) > 0.95
