@@ -115,6 +115,106 @@ def cmd_eval_mesh(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- maps, fuse, bench
+def _store(args):
+    from .map_store import MapStore
+    return MapStore(args.maps)
+
+
+def cmd_maps_list(args) -> int:
+    rows = _store(args).list()
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    if not rows:
+        print(f"no locations in {_store(args).root}")
+        return 0
+    print(f"{'location':<24}{'blocks':>8}{'MB':>8}{'sessions':>9}  {'updated (UTC)':<26}{'model':<16}status")
+    for r in rows:
+        mb = f"{r['size_bytes'] / 1e6:.2f}" if r["size_bytes"] else "-"
+        print(f"{r['name']:<24}{r['blocks'] if r['blocks'] is not None else '-':>8}{mb:>8}"
+              f"{r['sessions'] if r['sessions'] is not None else '-':>9}  {str(r['updated_utc'] or '-'):<26}"
+              f"{str(r['model_id'] or '-'):<16}{r['error'] or 'ok'}")
+    return 0
+
+
+def cmd_maps_info(args) -> int:
+    info = _store(args).info(args.name)
+    if args.json:
+        print(json.dumps(info, indent=1, default=str))
+    else:
+        for k, v in info.items():
+            print(f"{k:>20}: {v}")
+    return 0
+
+
+def cmd_maps_export(args) -> int:
+    r = _store(args).export(args.name, args.out, colour_by_confidence=not args.no_confidence)
+    print(f"wrote {r['path']} ({r['vertices']} vertices, {r['triangles']} triangles)")
+    return 0
+
+
+def cmd_maps_delete(args) -> int:
+    r = _store(args).delete(args.name)
+    print(f"deleted location {r['name']} ({', '.join(r['files'])})")
+    return 0
+
+
+def cmd_maps_restore(args) -> int:
+    r = _store(args).restore_previous(args.name)
+    print(f"location {r['name']}: previous generation {r['generation']} is current again"
+          + (f"; the replaced file is kept as {r['replaced']}" if r.get("replaced") else ""))
+    return 0
+
+
+def cmd_fuse(args) -> int:
+    from .datasets import open_sequence
+    from .fuse import fuse_sequence
+    from .map_store import MapStore
+    from .tsdf_map import TsdfMap
+    seq = open_sequence(args.dataset)
+    pred_dir = None if args.depth == "gt" else Path(args.depth)
+    if pred_dir is not None and not pred_dir.is_dir():
+        raise FileNotFoundError(f"{pred_dir}: no such prediction folder (or pass --depth gt)")
+    store = MapStore(args.maps)
+    extending = store.exists(args.location)
+    tsdf_map = store.load(args.location)[0] if extending else TsdfMap()
+    before = tsdf_map.num_blocks
+    counts = fuse_sequence(seq, tsdf_map, pred_dir, size_wh=args.size, progress=not args.quiet)
+    if counts["fused"] == 0:
+        raise ValueError(f"{args.dataset}: no frame could be fused ({counts})")
+    model_id = "ground-truth" if pred_dir is None else _model_id(pred_dir)
+    r = store.save(args.location, tsdf_map, {"frames": counts["fused"], "model_id": model_id,
+                                             "world_frame_id": f"{seq.format_name}:{Path(args.dataset).resolve().name}",
+                                             "source": str(args.dataset)})
+    print(f"{'extended' if extending else 'created'} location {args.location}: fused {counts['fused']} frames "
+          f"(skipped {counts['no_pose']} without pose, {counts['no_depth']} without depth); "
+          f"blocks {before} -> {tsdf_map.num_blocks}; file {r['size_bytes'] / 1e6:.2f} MB, "
+          f"generation {r['generation']}, {r['sessions']} sessions")
+    return 0
+
+
+def _model_id(pred_dir: Path) -> str:
+    p = pred_dir / "model.json"
+    if p.is_file():
+        try:
+            return str(json.loads(p.read_text()).get("model_id", "unknown"))
+        except json.JSONDecodeError:
+            pass
+    return "unknown"
+
+
+def cmd_bench_map(args) -> int:
+    from .bench import bench_map, format_bench_map, write_json
+    from .datasets import open_sequence
+    r = bench_map(open_sequence(args.dataset), repeats=args.repeats, progress=not args.quiet)
+    print(format_bench_map(r))
+    if args.json:
+        write_json(args.json, r)
+        print(f"wrote {args.json}")
+    return 0
+
+
 # ---------------------------------------------------------------- demo
 def cmd_demo(args) -> int:
     from .demo import run_demo
@@ -178,6 +278,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float, default=0.05, help="precision/recall threshold (m)")
     p.add_argument("--json", default=None)
 
+    maps = sub.add_parser("maps", help="the per-location map store").add_subparsers(
+        dest="sub", required=True, metavar="SUBCOMMAND")
+    maps_help = "maps root (default ~/.local/share/edge-app/maps or $EDGE_APP_MAPS)"
+    p = add(maps, "list", cmd_maps_list, "list stored locations")
+    p.add_argument("--maps", default=None, help=maps_help)
+    p.add_argument("--json", action="store_true")
+    p = add(maps, "info", cmd_maps_info, "header of a location's map (checksum verified)")
+    p.add_argument("name")
+    p.add_argument("--maps", default=None, help=maps_help)
+    p.add_argument("--json", action="store_true")
+    p = add(maps, "export", cmd_maps_export, "write a location's mesh as PLY (colour = confidence)")
+    p.add_argument("name")
+    p.add_argument("out")
+    p.add_argument("--maps", default=None, help=maps_help)
+    p.add_argument("--no-confidence", action="store_true", help="no confidence colours")
+    p = add(maps, "delete", cmd_maps_delete, "delete a location and its map files")
+    p.add_argument("name")
+    p.add_argument("--maps", default=None, help=maps_help)
+    p = add(maps, "restore", cmd_maps_restore, "make a location's previous map generation current")
+    p.add_argument("name")
+    p.add_argument("--maps", default=None, help=maps_help)
+
+    p = add(sub, "fuse", cmd_fuse, "build or extend a location's map from ground-truth or predicted depth")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--depth", required=True, help="'gt' or a folder of <frame_id>.npy/.png predictions")
+    p.add_argument("--location", required=True)
+    p.add_argument("--maps", default=None, help=maps_help)
+    p.add_argument("--size", type=_size, default=(256, 192), help="fusion resolution WxH")
+
+    bench = sub.add_parser("bench", help="benchmarks (print figures, write JSON)").add_subparsers(
+        dest="sub", required=True, metavar="SUBCOMMAND")
+    p = add(bench, "map", cmd_bench_map, "TSDF integrate / render / mesh / save / load timings and sizes")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--repeats", type=int, default=3, help="repeats of mesh, save and load")
+    p.add_argument("--json", default=None)
+
     p = add(sub, "demo", cmd_demo, "the demo: render a synthetic room, replay it, score the results")
     p.add_argument("--out", default="out/demo")
     p.add_argument("--seed", type=int, default=7)
@@ -189,9 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .datasets.base import DatasetError
     from .depth_io import FrameReadError
+    from .map_store import MapStoreError
     try:
         return int(args.fn(args) or 0)
-    except (DatasetError, FrameReadError, FileNotFoundError, ValueError, KeyError, OSError) as e:
+    except (DatasetError, FrameReadError, FileNotFoundError, ValueError, KeyError, OSError,
+            MapStoreError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
         print(f"edge-app: error: {msg}", file=sys.stderr)
         return 2

@@ -1,0 +1,93 @@
+"""Benchmarks (CLI `edge-app bench ...`): print figures and write JSON. Medians and p95 over
+repeated runs, because these machines are noisy; never used as pass/fail unit tests."""
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .datasets.base import SequenceReader
+from .fuse import FUSE_SIZE_WH, depth_for_fusion
+from .tsdf_map import TsdfMap
+
+
+def _stats_ms(seconds: list[float]) -> dict:
+    a = np.asarray(seconds) * 1000.0
+    return {"median_ms": round(float(np.median(a)), 3), "p95_ms": round(float(np.percentile(a, 95)), 3),
+            "n": int(len(a))}
+
+
+def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = FUSE_SIZE_WH,
+              progress: bool = True) -> dict:
+    """Integrate every frame's ground truth (timed per frame), render a hint with confidence at
+    every frame's pose, extract the mesh, save and reload the map file (`repeats` times each)."""
+    from tqdm import tqdm
+    from .map_store import MapStore
+    frames = []
+    for i in tqdm(range(len(seq)), desc="read", unit="frame", disable=not progress):
+        f = seq.read(i)
+        if f.has_valid_pose and f.depth_hw is not None:
+            d, K = depth_for_fusion(f, None, None, size_wh)
+            frames.append((d, K, f.world_T_cam))
+    if not frames:
+        raise ValueError(f"{seq.path}: no frame with a pose and depth to benchmark")
+    t_int, t_ren = [], []
+    m = TsdfMap()
+    for d, K, T in tqdm(frames, desc="integrate", unit="frame", disable=not progress):
+        t0 = time.perf_counter()
+        m.integrate(d, K, T)
+        t_int.append(time.perf_counter() - t0)
+    for d, K, T in tqdm(frames, desc="render", unit="frame", disable=not progress):
+        t0 = time.perf_counter()
+        m.render(K, T, size_wh, min_confidence=0.025)
+        t_ren.append(time.perf_counter() - t0)
+    t_mesh, t_save, t_load, t_first = [], [], [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        store = MapStore(Path(tmp) / "maps")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            mesh = m.extract_mesh()
+            t_mesh.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            store.save("bench", m, {"model_id": "ground-truth", "frames": len(frames)})
+            t_save.append(time.perf_counter() - t0)
+            d, K, T = frames[0]
+            t0 = time.perf_counter()
+            m2, _ = store.load("bench")
+            t1 = time.perf_counter()
+            m2.render(K, T, size_wh, min_confidence=0.025)
+            t_load.append(t1 - t0)
+            t_first.append(time.perf_counter() - t0)
+        map_bytes = (store.folder("bench") / "map.edt").stat().st_size
+        npz = Path(tmp) / "open3d.npz"
+        m.vbg.save(str(npz))
+        npz_bytes = npz.stat().st_size
+    return {
+        "dataset": str(seq.path), "frames": len(frames), "size_wh": list(size_wh),
+        "voxel_size_m": m.config.voxel_size_m, "blocks": m.num_blocks, "mesh_triangles": len(mesh.triangles),
+        "integrate": _stats_ms(t_int), "render_with_confidence": _stats_ms(t_ren),
+        "mesh_extraction": _stats_ms(t_mesh), "save": _stats_ms(t_save), "load": _stats_ms(t_load),
+        "load_and_first_render": _stats_ms(t_first), "map_file_bytes": int(map_bytes),
+        "open3d_npz_bytes": int(npz_bytes), "size_ratio_vs_open3d_npz": round(map_bytes / npz_bytes, 4),
+    }
+
+
+def format_bench_map(r: dict) -> str:
+    rows = [("integrate", r["integrate"]), ("hint render + confidence", r["render_with_confidence"]),
+            ("mesh extraction", r["mesh_extraction"]), ("save map file", r["save"]),
+            ("load map file", r["load"]), ("load + first render", r["load_and_first_render"])]
+    out = [f"map benchmark: {r['dataset']} ({r['frames']} frames at {r['size_wh'][0]}x{r['size_wh'][1]}, "
+           f"{r['blocks']} blocks of 8³ x {r['voxel_size_m'] * 100:.0f} cm)",
+           f"{'stage':<26}{'median ms':>10}{'p95 ms':>10}{'n':>6}", "-" * 52]
+    out += [f"{name:<26}{s['median_ms']:>10.2f}{s['p95_ms']:>10.2f}{s['n']:>6}" for name, s in rows]
+    out.append(f"map file {r['map_file_bytes'] / 1e6:.2f} MB vs Open3D npz {r['open3d_npz_bytes'] / 1e6:.2f} MB "
+               f"(ratio {r['size_ratio_vs_open3d_npz']:.3f})")
+    return "\n".join(out)
+
+
+def write_json(path, obj: dict) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(obj, indent=1))
