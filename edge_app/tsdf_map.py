@@ -242,7 +242,8 @@ class TsdfMap:
         if fragments > self._fragment_capacity:
             # Open3D's ray cast keeps a buffer of range-map fragments and, when a call needs more
             # than it holds, grows it but returns that call's image empty or in part. Grow it
-            # ahead of need with a throw-away cast over the blocks listed three times.
+            # ahead of need with a throw-away cast over the blocks listed three times (at the
+            # full size: a 1/8-size warm-up made the next cast stall).
             cast(np.concatenate([blocks] * 3), ["depth"])
             self._fragment_capacity = 3 * fragments
         result = cast(blocks, ["depth", "index", "interp_ratio"])
