@@ -12,7 +12,7 @@ match nothing are used as clutter only.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Optional
 
@@ -105,7 +105,7 @@ class TextureSpec:
 @dataclass
 class TextureLibrary:
     """The textures available to a scene, by category."""
-    source: str                                     # "files" or "procedural"
+    source: str                                     # "files", "files+procedural" or "procedural"
     root: Optional[Path]
     specs: list[TextureSpec] = field(default_factory=list)
 
@@ -115,8 +115,9 @@ class TextureLibrary:
 
 def scan_textures(textures_dir) -> TextureLibrary:
     """Index the image files under `textures_dir` (recursively, sorted, so the result is
-    deterministic). Returns a procedural library when the folder is None, missing, or holds no
-    usable images for walls, floors and furniture."""
+    deterministic). Returns a procedural library when the folder is None, missing or holds no
+    images; categories no file covers are filled with procedural textures (source
+    "files+procedural" when that includes floors, walls or furniture)."""
     if textures_dir is None:
         return procedural_library()
     root = Path(textures_dir)
@@ -131,18 +132,18 @@ def scan_textures(textures_dir) -> TextureLibrary:
         if not cats:
             continue
         specs.append(TextureSpec(name=rel, categories=cats, path=p))
+    if not specs:
+        return procedural_library()
     lib = TextureLibrary(source="files", root=root, specs=specs)
-    if not all(lib.of(c) for c in ("floor", "wall", "furniture")):
-        # too few real textures to dress a room: fill the gaps procedurally
-        proc = procedural_library()
-        for c in ("floor", "wall", "ceiling", "furniture", "clutter", "poster", "door"):
-            if not lib.of(c):
-                lib.specs.extend(s for s in proc.specs if c in s.categories and s not in lib.specs)
-        lib.source = "files+procedural" if specs else "procedural"
-        if not specs:
-            lib.root = None
-    elif not lib.of("ceiling"):
-        lib.specs.extend(s for s in procedural_library().specs if "ceiling" in s.categories)
+    missing = [c for c in CATEGORIES if not lib.of(c)]
+    if missing:
+        # too few real textures to dress every surface: fill the gaps procedurally
+        for s in procedural_library().specs:
+            cats = tuple(c for c in s.categories if c in missing)
+            if cats:     # used only where no real texture exists
+                lib.specs.append(replace(s, categories=cats))
+        if any(c in missing for c in ("floor", "wall", "furniture")):
+            lib.source = "files+procedural"
     return lib
 
 
@@ -213,7 +214,11 @@ def _fbm(size: int, rng: np.random.Generator, beta: float = 2.0, lo: float = 1.0
 
 
 def _colour(rng: np.random.Generator, lo: float = 0.2, hi: float = 0.9) -> np.ndarray:
-    return rng.uniform(lo, hi, 3).astype(np.float32)
+    """A random colour with channels in [lo, hi], pulled toward its grey (interiors are
+    rarely fully saturated)."""
+    c = rng.uniform(lo, hi, 3)
+    sat = rng.uniform(0.25, 0.8)
+    return (c.mean() + (c - c.mean()) * sat).astype(np.float32)
 
 
 def _mix(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -1,0 +1,307 @@
+"""The procedural scene generator (sim/scene.py): determinism, format, exact depth, camera path."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from edge_app.datasets.base import DatasetError
+from edge_app.datasets.own import OwnSequence
+from edge_app.frame import is_valid_pose
+from edge_app.geometry import backproject_depth, invert_T, transform_points, warp_depth
+from sim import scene as S
+from sim import textures as T
+
+SIZE = (160, 120)
+N = 30
+
+
+def _frames(path):
+    seq = OwnSequence(path)
+    return seq, [seq.read(i) for i in range(len(seq))]
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory):
+    out = tmp_path_factory.mktemp("scene") / "a"
+    stats = S.generate_scene(out, seed=3, frames=N, size_wh=SIZE, progress=False)
+    return out, stats
+
+
+@pytest.fixture(scope="module")
+def frames_a(run_a):
+    return _frames(run_a[0])[1]
+
+
+def test_same_seed_gives_identical_files(run_a, frames_a, tmp_path):
+    out_b = tmp_path / "b"
+    S.generate_scene(out_b, seed=3, frames=N, size_wh=SIZE, progress=False)
+    fb = _frames(out_b)[1]
+    assert len(fb) == len(frames_a) == N
+    for x, y in zip(frames_a, fb):
+        assert np.array_equal(x.depth_hw, y.depth_hw)
+        assert np.array_equal(x.rgb_hw3, y.rgb_hw3)
+        assert np.array_equal(x.world_T_cam, y.world_T_cam)
+    a, _ = run_a
+    assert (a / "scene.json").read_bytes() == (out_b / "scene.json").read_bytes()
+    assert (a / "mesh.ply").read_bytes() == (out_b / "mesh.ply").read_bytes()
+    for i in (0, N - 1):
+        assert (a / "rgb" / f"{i:06d}.jpg").read_bytes() == (out_b / "rgb" / f"{i:06d}.jpg").read_bytes()
+
+
+def test_different_seeds_differ(run_a, frames_a, tmp_path):
+    st = S.generate_scene(tmp_path / "c", seed=4, frames=3, size_wh=SIZE, progress=False)
+    fc = _frames(tmp_path / "c")[1]
+    assert st["room_size_m"] != run_a[1]["room_size_m"]
+    assert not np.array_equal(fc[0].depth_hw, frames_a[0].depth_hw)
+    assert not np.allclose(fc[0].world_T_cam, frames_a[0].world_T_cam)
+
+
+def test_output_is_a_valid_own_sequence(run_a, frames_a):
+    out, stats = run_a
+    seq = OwnSequence(out)
+    assert seq.header["complete"] is True and seq.header["frames"] == N
+    assert stats["frames"] == N and stats["seed"] == 3
+    K = S.default_K(SIZE)
+    assert K[0, 0] == pytest.approx(525.0 * SIZE[0] / 640) and K[0, 2] == pytest.approx((SIZE[0] - 1) / 2)
+    for i, f in enumerate(frames_a):
+        assert f.frame_id == i
+        assert f.timestamp_s == pytest.approx(i / 30.0)
+        assert f.size_wh == SIZE and f.rgb_hw3.dtype == np.uint8
+        assert is_valid_pose(f.world_T_cam)
+        np.testing.assert_allclose(f.K_33, K)
+        assert f.depth_hw.shape == (SIZE[1], SIZE[0]) and f.depth_hw.dtype == np.float32
+        assert (f.depth_hw > 0).mean() > 0.999          # a closed room: every ray hits
+        assert f.rgb_hw3.std() > 8                      # textured and shaded, not flat
+    info = json.loads((out / "scene.json").read_text())
+    assert info["seed"] == 3 and info["version"] == S.GENERATOR_VERSION
+    assert len(info["objects"]) >= 5 and info["lights"]
+    assert stats["fps_rendered"] > 0 and stats["seconds"] > 0
+
+
+def test_depth_is_z_depth_on_the_reference_mesh(run_a, frames_a):
+    """Back-projected depth (z-depth with K and pose) lands on the saved mesh. Were it the ray
+    length, off-centre points would miss the surfaces by centimetres."""
+    import open3d as o3d
+    out, _ = run_a
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    for f in frames_a[::10]:
+        pts, _ = backproject_depth(f.depth_hw, f.K_33)
+        pw = transform_points(f.world_T_cam, pts).astype(np.float32)
+        d = sc.compute_distance(o3d.core.Tensor(pw)).numpy()
+        assert np.median(d) < 1e-3                  # mm PNG quantisation
+        assert np.quantile(d, 0.95) < 3e-3
+        # and the image corners (longest rays) are as exact as the centre
+        h, w = f.depth_hw.shape
+        corner = np.zeros((h, w), bool)
+        corner[: h // 6, : w // 6] = corner[-h // 6:, -w // 6:] = True
+        cpts, _ = backproject_depth(np.where(corner, f.depth_hw, 0).astype(np.float32), f.K_33)
+        dc = sc.compute_distance(o3d.core.Tensor(transform_points(f.world_T_cam, cpts).astype(np.float32))).numpy()
+        assert np.median(dc) < 1e-3
+
+
+def test_depth_reprojects_between_frames(tmp_path):
+    """Frame i's depth warped into frame j agrees with frame j's depth (640x480, so that the
+    warp's rounding to whole pixels stays below a millimetre on most pixels)."""
+    out = tmp_path / "hires"
+    S.generate_scene(out, seed=5, frames=12, size_wh=(640, 480), progress=False, noise=False)
+    _, fr = _frames(out)
+    for i, j in ((0, 6), (5, 11)):
+        a, b = fr[i], fr[j]
+        warped = warp_depth(a.depth_hw, a.K_33, a.world_T_cam, b.K_33, b.world_T_cam, b.size_wh)
+        both = (warped > 0) & (b.depth_hw > 0)
+        assert both.mean() > 0.3, "frames should overlap"
+        res = np.abs(warped[both] - b.depth_hw[both])
+        assert np.median(res) < 2e-3
+    # and an exact check without the rounding: project frame i's points into frame j and
+    # compare with frame j's depth interpolated as inverse depth (exact on planes)
+    a, b = fr[0], fr[3]
+    pts, _ = backproject_depth(a.depth_hw, a.K_33)
+    pj = transform_points(invert_T(b.world_T_cam) @ a.world_T_cam, pts)
+    u = pj[:, 0] / pj[:, 2] * b.K_33[0, 0] + b.K_33[0, 2]
+    v = pj[:, 1] / pj[:, 2] * b.K_33[1, 1] + b.K_33[1, 2]
+    h, w = b.depth_hw.shape
+    ok = (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1) & (pj[:, 2] > 0.1)
+    u, v, z = u[ok], v[ok], pj[ok, 2]
+    u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - u0, v - v0
+    q = [b.depth_hw[v0 + dv, u0 + du] for dv in (0, 1) for du in (0, 1)]
+    q = np.stack(q, 1).astype(np.float64)
+    smooth = (q.min(1) > 0) & (q.max(1) - q.min(1) < 0.05)
+    inv = 1.0 / np.where(q > 0, q, 1.0)
+    wts = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], 1)
+    zj = 1.0 / (inv * wts).sum(1)
+    res = np.abs(zj - z)[smooth]
+    assert smooth.mean() > 0.3
+    assert np.median(res) < 1e-3 and np.quantile(res, 0.9) < 3e-3
+
+
+def test_depth_range_and_camera_path(run_a, frames_a):
+    _, stats = run_a
+    lx, ly, H = stats["room_size_m"]
+    med = np.array([np.median(f.depth_hw[f.depth_hw > 0]) for f in frames_a])
+    assert 0.5 <= np.median(med) <= 4.0
+    assert np.mean((med >= 0.5) & (med <= 4.0)) >= 0.8
+    P = np.stack([f.world_T_cam for f in frames_a])
+    t = P[:, :3, 3]
+    assert np.all(t[:, 0] > 0.3) and np.all(t[:, 0] < lx - 0.3)
+    assert np.all(t[:, 1] > 0.3) and np.all(t[:, 1] < ly - 0.3)
+    assert np.all(t[:, 2] > 0.75) and np.all(t[:, 2] < min(2.05, H - 0.3))
+    assert stats["min_clearance_m"] >= 0.3
+    _check_smooth(P, fps=30.0)
+
+
+def _check_smooth(P, fps):
+    step = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)
+    assert step.max() < 1.5 / fps                       # < 1.5 m/s
+    rel = np.einsum("nji,njk->nik", P[:-1, :3, :3], P[1:, :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert ang.max() < 150.0 / fps                      # < 150 deg/s
+    # acceleration bounded too (no jerks): second differences of the position
+    if len(P) > 2:
+        acc = np.linalg.norm(np.diff(P[:, :3, 3], 2, axis=0), axis=1) * fps * fps
+        assert acc.max() < 6.0                          # m/s^2
+    # roll: the camera's x axis stays near horizontal (world z up)
+    roll = np.degrees(np.arcsin(np.clip(P[:, 2, 0], -1, 1)))
+    assert np.abs(roll).max() < 6.0
+
+
+def test_long_path_revisits_earlier_views():
+    """Path planning only (no images): rooms are 3-8 m, the path is smooth and comes back."""
+    lib = T.procedural_library()
+    n_revisits = 0
+    for seed in (0, 1):
+        layout = S._build_layout(np.random.default_rng([seed, 0]), lib)
+        lx, ly, H = layout.room
+        assert 3.0 <= lx <= 8.0 and 3.0 <= ly <= 8.0 and 2.4 <= H <= 3.2
+        r = S._Renderer(layout, (64, 48), S.default_K((64, 48)), np.random.default_rng([seed, 2]), True)
+        planner = S._PathPlanner(layout, r, np.random.default_rng([seed, 1]), 30.0, 1.0)
+        poses, revisits = planner.plan_path(450)
+        assert len(poses) == 450
+        _check_smooth(poses, 30.0)
+        assert r.clearance(poses[:, :3, 3]).min() >= 0.3
+        for rv in revisits:
+            a, b = poses[rv["first_frame"]], poses[rv["revisit_frame"]]
+            assert rv["revisit_frame"] - rv["first_frame"] >= 90
+            assert np.linalg.norm(a[:3, 3] - b[:3, 3]) < 0.25
+            cosang = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2
+            assert math.degrees(math.acos(np.clip(cosang, -1, 1))) < 15
+        n_revisits += len(revisits)
+    assert n_revisits >= 2
+
+
+def test_room_sizes_over_seeds():
+    lib = T.procedural_library()
+    for seed in range(6):
+        layout = S._build_layout(np.random.default_rng([seed, 0]), lib)
+        lx, ly, H = layout.room
+        assert 3.0 <= lx <= 8.0 and 3.0 <= ly <= 8.0 and 2.4 <= H <= 3.2
+        kinds = {o["kind"] for o in layout.objects}
+        assert "room" in kinds and "ceiling_lamp" in kinds and len(layout.objects) >= 5
+        tris = np.concatenate(layout.soup.tris)
+        lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+        # nothing sticks out of the room
+        assert np.all(lo >= -1e-6) and np.all(hi <= np.array([lx, ly, H]) + 1e-6)
+
+
+def test_procedural_textures_without_texture_folder(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for tdir in (empty, tmp_path / "missing"):
+        out = tmp_path / f"out_{tdir.name}"
+        st = S.generate_scene(out, seed=1, frames=2, size_wh=(64, 48), textures_dir=tdir, progress=False)
+        assert st["texture_source"] == "procedural"
+        info = json.loads((out / "scene.json").read_text())
+        assert all(m["texture"].startswith("proc:") for m in info["materials"])
+        f = OwnSequence(out).read(0)
+        assert f.rgb_hw3.std() > 5
+
+
+def test_partial_texture_folder_is_filled_procedurally(tmp_path):
+    import cv2
+    tdir = tmp_path / "tex"
+    tdir.mkdir()
+    img = T.procedural_texture("wood", 64, np.random.default_rng(1))
+    cv2.imwrite(str(tdir / "dark-wood.png"), img[:, :, ::-1])
+    lib = T.scan_textures(tdir)
+    assert lib.source == "files+procedural"
+    assert [s.name for s in lib.of("furniture")] == ["dark-wood.png"]   # the real one is not diluted
+    assert all(s.procedural for s in lib.of("wall"))
+    out = tmp_path / "o"
+    st = S.generate_scene(out, seed=1, frames=2, size_wh=(64, 48), textures_dir=tdir, progress=False)
+    assert st["texture_source"] == "files+procedural"
+    info = json.loads((out / "scene.json").read_text())
+    assert "dark-wood.png" in {m["texture"] for m in info["materials"]}
+
+
+def test_real_textures_are_used_when_present(run_a):
+    tdir = S.default_textures_dir()
+    if tdir is None or not T.scan_textures(tdir).specs:
+        pytest.skip("no texture folder here")
+    assert run_a[1]["texture_source"] in ("files", "files+procedural")
+    info = json.loads((run_a[0] / "scene.json").read_text())
+    assert any(not m["texture"].startswith("proc:") for m in info["materials"])
+
+
+def test_procedural_texture_kinds_are_tileable_and_deterministic():
+    for kind in T._PROC_KINDS:
+        a = T.procedural_texture(kind, 64, np.random.default_rng(0))
+        b = T.procedural_texture(kind, 64, np.random.default_rng(0))
+        assert a.shape == (64, 64, 3) and a.dtype == np.uint8
+        assert np.array_equal(a, b)
+        assert a.std() > 1.0, kind
+
+
+def test_default_textures_dir_honours_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("EDGE_APP_TEXTURES", str(tmp_path))
+    assert S.default_textures_dir() == tmp_path
+    monkeypatch.delenv("EDGE_APP_TEXTURES")
+    d = S.default_textures_dir()
+    assert d is None or d.name == "permissive"
+
+
+def test_noise_changes_rgb_not_depth(tmp_path):
+    a, b = tmp_path / "n1", tmp_path / "n0"
+    S.generate_scene(a, seed=2, frames=2, size_wh=(64, 48), noise=True, progress=False)
+    S.generate_scene(b, seed=2, frames=2, size_wh=(64, 48), noise=False, progress=False)
+    fa, fb = OwnSequence(a).read(1), OwnSequence(b).read(1)
+    assert np.array_equal(fa.depth_hw, fb.depth_hw)
+    assert np.array_equal(fa.world_T_cam, fb.world_T_cam)
+    assert not np.array_equal(fa.rgb_hw3, fb.rgb_hw3)
+
+
+@pytest.mark.parametrize("kw, name", [
+    ({"frames": 0}, "frames"),
+    ({"frames": 2.5}, "frames"),
+    ({"size_wh": (0, 48)}, "size_wh"),
+    ({"size_wh": (64,)}, "size_wh"),
+    ({"size_wh": (-64, 48)}, "size_wh"),
+    ({"speed": 0}, "speed"),
+    ({"fps": -1}, "fps"),
+    ({"seed": "x"}, "seed"),
+])
+def test_bad_arguments_raise(tmp_path, kw, name):
+    args = {"seed": 1, "frames": 2, "size_wh": (64, 48), "progress": False}
+    args.update(kw)
+    with pytest.raises(ValueError, match=name):
+        S.generate_scene(tmp_path / "x", **args)
+    assert not (tmp_path / "x").exists()
+
+
+def test_non_empty_out_dir_needs_overwrite(tmp_path):
+    out = tmp_path / "o"
+    S.generate_scene(out, seed=1, frames=2, size_wh=(64, 48), progress=False)
+    with pytest.raises(DatasetError, match="overwrite"):
+        S.generate_scene(out, seed=1, frames=2, size_wh=(64, 48), progress=False)
+    st = S.generate_scene(out, seed=2, frames=3, size_wh=(64, 48), progress=False, overwrite=True)
+    assert len(OwnSequence(out)) == 3 and st["seed"] == 2
+    other = tmp_path / "not_a_sequence"
+    other.mkdir()
+    (other / "keep.txt").write_text("x")
+    with pytest.raises(DatasetError):
+        S.generate_scene(other, seed=1, frames=2, size_wh=(64, 48), progress=False, overwrite=True)
+    assert (other / "keep.txt").exists()
