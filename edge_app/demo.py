@@ -1,5 +1,6 @@
 """The README's main command, at this stage of the project: render (or reuse) a synthetic room,
-replay it through the simulated camera cleanly and with faults, and score what arrived.
+replay it through the simulated camera cleanly and with faults, score what arrived, then fuse
+the room into a location map, render hints from it and score its mesh.
 
 The depth model does not exist yet, so the depth scored here is the replayed ground truth
 (written as uint16 mm PNGs exactly as predictions will be): it checks the whole replay →
@@ -47,6 +48,40 @@ def _replay(seq: OwnSequence, pred_dir: Path, faults: str, quiet: bool) -> dict:
             "replay_fps": cam.stats["yielded"] / max(time.monotonic() - t0, 1e-9), "stats": cam.stats}
 
 
+def _map_stage(seq: OwnSequence, out: Path, quiet: bool) -> dict:
+    """Fuse every 5th frame's ground truth into a TSDF, save it as the demo location, render a
+    hint at every 10th pose, export the mesh and score it against the scene's reference mesh."""
+    from .fuse import depth_for_fusion
+    from .map_store import MapStore
+    from .metrics import mesh_metrics
+    from .tsdf_map import TsdfMap
+    m = TsdfMap()
+    t_int, t_ren, rels = [], [], []
+    for i in range(0, len(seq), 5):
+        f = seq.read(i)
+        d, K = depth_for_fusion(f, None, None, (256, 192))
+        t0 = time.perf_counter()
+        m.integrate(d, K, f.world_T_cam)
+        t_int.append(time.perf_counter() - t0)
+    for i in range(0, len(seq), 10):
+        f = seq.read(i)
+        d, K = depth_for_fusion(f, None, None, (256, 192))
+        t0 = time.perf_counter()
+        hint, _ = m.render(K, f.world_T_cam, (256, 192), min_confidence=0.025)
+        t_ren.append(time.perf_counter() - t0)
+        both = (hint > 0) & (d > 0)
+        rels.append(float((abs(hint[both] - d[both]) / d[both]).mean()))
+    store = MapStore(out / "maps")
+    saved = store.save("demo-room", m, {"model_id": "ground-truth", "frames": len(t_int)})
+    mesh_path = out / "map_mesh.ply"
+    store.export("demo-room", mesh_path)
+    mm = mesh_metrics(mesh_path, seq.path / "mesh.ply", n_points=100_000)
+    return {"fused_frames": len(t_int), "blocks": m.num_blocks, "map_bytes": saved["size_bytes"],
+            "integrate_ms": 1000 * float(sorted(t_int)[len(t_int) // 2]),
+            "render_ms": 1000 * float(sorted(t_ren)[len(t_ren) // 2]),
+            "hint_abs_rel": float(sum(rels) / len(rels)), "mesh": mm, "mesh_path": str(mesh_path)}
+
+
 def run_demo(out: Path, seed: int = 7, frames: int = 240, quiet: bool = False) -> int:
     from .evaluate import evaluate_depth
     out.mkdir(parents=True, exist_ok=True)
@@ -67,8 +102,19 @@ def run_demo(out: Path, seed: int = 7, frames: int = 240, quiet: bool = False) -
               f"{m['abs_rel']:>8.4f} {m['abs_diff']:>8.4f} {m['a5']:>7.2f} {rep['replay_fps']:>9.1f}")
     print(f"\nfaults injected in the faulty replay: {DEMO_FAULTS}")
     print("camera counters:", json.dumps(rows[1][1]["stats"]))
+    ms = _map_stage(seq, out, quiet)
+    mm = ms["mesh"]
+    print(f"\nMap (ground truth of every 5th frame fused at 256x192, location 'demo-room' in {out / 'maps'}):")
+    print(f"{'fused':>6} {'blocks':>7} {'file MB':>8} {'integrate ms':>13} {'hint ms':>8} {'hint Abs Rel':>13} "
+          f"{'acc m':>7} {'comp m':>7} {'F@5cm':>6}")
+    print(f"{ms['fused_frames']:>6} {ms['blocks']:>7} {ms['map_bytes'] / 1e6:>8.2f} {ms['integrate_ms']:>13.1f} "
+          f"{ms['render_ms']:>8.1f} {ms['hint_abs_rel']:>13.4f} {mm['acc']:>7.4f} {mm['comp']:>7.4f} "
+          f"{mm['fscore']:>6.3f}")
+    print(f"mesh: {ms['mesh_path']} (scored against {seq.path / 'mesh.ply'}; completion counts the parts "
+          "of the room the camera never saw)")
     summary = {name: {**{k: v for k, v in rep.items() if k != "stats"}, "camera": rep["stats"],
                       "metrics": m} for name, rep, m in rows}
+    summary["map"] = ms
     (out / "demo.json").write_text(json.dumps(summary, indent=1))
     print(f"wrote {out / 'demo.json'}")
     return 0

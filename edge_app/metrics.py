@@ -15,8 +15,9 @@ of exactly 1.1 x ground truth gives a ratio that rounds to 1.1 or to its float n
 it may fall on either side of the 1.10 threshold pixel by pixel; no tolerance is added (the
 published definition is used unchanged).
 
-Mesh (`mesh_metrics`): points sampled uniformly on both surfaces, nearest-neighbour distances
-both ways with open3d's KD-tree, distances capped at `cap_m` (1 m) for accuracy/completion;
+Mesh (`mesh_metrics`): points sampled uniformly on both surfaces, each point's distance to the
+other surface (point-to-triangle; KD-tree nearest point where a side is a point cloud), distances
+capped at `cap_m` (1 m) for accuracy/completion;
 precision/recall = fractions of points closer than `threshold_m` (5 cm).
 """
 from __future__ import annotations
@@ -117,8 +118,9 @@ def mean_metrics(per_frame: Iterable[dict]) -> dict:
 
 # ---------------------------------------------------------------- mesh metrics
 
-def _as_point_cloud(geom, n_points: int, what: str):
-    """An open3d PointCloud from a path, TriangleMesh or PointCloud (meshes are sampled)."""
+def _load_geometry(geom, what: str):
+    """An open3d TriangleMesh or PointCloud from a path or object, checked to be non-empty
+    and finite (a PLY with vertices only is a point cloud)."""
     import open3d as o3d
 
     name = what
@@ -129,7 +131,6 @@ def _as_point_cloud(geom, n_points: int, what: str):
             raise ValueError(f"{name}: mesh file missing")
         mesh = o3d.io.read_triangle_mesh(str(path))
         if len(mesh.triangles) == 0:
-            # Maybe a point cloud file (PLY with vertices only), or unreadable.
             pcd = o3d.io.read_point_cloud(str(path))
             if len(pcd.points) == 0:
                 raise ValueError(f"{name}: unreadable or empty mesh (no triangles, no points)")
@@ -139,13 +140,9 @@ def _as_point_cloud(geom, n_points: int, what: str):
     if isinstance(geom, o3d.geometry.TriangleMesh):
         if len(geom.triangles) == 0 or len(geom.vertices) == 0:
             raise ValueError(f"{name}: empty mesh (no triangles)")
-        verts = np.asarray(geom.vertices)
-        if not np.all(np.isfinite(verts)):
+        if not np.all(np.isfinite(np.asarray(geom.vertices))):
             raise ValueError(f"{name}: mesh has non-finite vertices")
-        pcd = geom.sample_points_uniformly(number_of_points=int(n_points))
-        if len(pcd.points) == 0:
-            raise ValueError(f"{name}: mesh has zero surface area, nothing to sample")
-        return pcd
+        return geom
     if isinstance(geom, o3d.geometry.PointCloud):
         if len(geom.points) == 0:
             raise ValueError(f"{name}: empty point cloud")
@@ -156,25 +153,52 @@ def _as_point_cloud(geom, n_points: int, what: str):
                     f"got {type(geom).__name__}")
 
 
+def _sample(geom, n_points: int, what: str) -> np.ndarray:
+    """N,3 points: uniform samples on a mesh's surface, a point cloud's points as they are."""
+    import open3d as o3d
+    if isinstance(geom, o3d.geometry.TriangleMesh):
+        pcd = geom.sample_points_uniformly(number_of_points=int(n_points))
+        if len(pcd.points) == 0:
+            raise ValueError(f"{what}: mesh has zero surface area, nothing to sample")
+        return np.asarray(pcd.points)
+    return np.asarray(geom.points)
+
+
+def _distances(pts_n3: np.ndarray, target) -> np.ndarray:
+    """Distance of each point to the target: to its surface for a mesh (exact point-to-triangle,
+    Open3D's RaycastingScene), to the nearest point for a point cloud (KD-tree). Point-to-point
+    distances against a sampled mesh would measure the sampling spacing (~4 cm for a room at
+    100k points), not the geometry."""
+    import open3d as o3d
+    if isinstance(target, o3d.geometry.TriangleMesh):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(target))
+        q = o3d.core.Tensor(np.ascontiguousarray(pts_n3, dtype=np.float32))
+        return scene.compute_distance(q).numpy().astype(np.float64)
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_n3))
+    return np.asarray(src.compute_point_cloud_distance(target), dtype=np.float64)
+
+
 def mesh_metrics(pred, ref, n_points: int = 200_000, threshold_m: float = 0.05,
                  cap_m: float = 1.0, seed: int = 0) -> dict:
     """Accuracy, completion, chamfer (metres) and precision, recall, F-score (fractions 0-1) of
     a predicted surface against a reference one.
 
     `pred`, `ref`: mesh file paths (anything open3d reads: PLY, OBJ, ...) or open3d
-    TriangleMesh / PointCloud objects. Meshes are sampled with `n_points` uniform points
-    (open3d's RNG seeded with `seed`, so results are reproducible; pred is sampled first);
-    point clouds are used as they are.
+    TriangleMesh / PointCloud objects. `n_points` points are sampled uniformly on each mesh
+    (open3d's RNG seeded with `seed`; pred first); a point cloud is used as it is. Each point's
+    distance is to the other side's surface (point-to-triangle) or, for a point cloud, to its
+    nearest point; capped at `cap_m` for accuracy and completion.
     """
     import open3d as o3d
 
     if n_points <= 0:
         raise ValueError(f"n_points must be positive, got {n_points}")
     o3d.utility.random.seed(int(seed))
-    pred_pcd = _as_point_cloud(pred, n_points, "predicted")
-    ref_pcd = _as_point_cloud(ref, n_points, "reference")
-    d_pred = np.asarray(pred_pcd.compute_point_cloud_distance(ref_pcd), dtype=np.float64)
-    d_ref = np.asarray(ref_pcd.compute_point_cloud_distance(pred_pcd), dtype=np.float64)
+    pred_g = _load_geometry(pred, "predicted")
+    ref_g = _load_geometry(ref, "reference")
+    d_pred = _distances(_sample(pred_g, n_points, "predicted"), ref_g)
+    d_ref = _distances(_sample(ref_g, n_points, "reference"), pred_g)
     acc = float(np.mean(np.minimum(d_pred, cap_m)))
     comp = float(np.mean(np.minimum(d_ref, cap_m)))
     prec = float(np.mean(d_pred < threshold_m))
