@@ -88,3 +88,20 @@ class SequenceReader(ABC):
         imu = self.imu_samples()
         out["imu_samples"] = 0 if imu is None else int(len(imu))
         return out
+
+
+class FixedRateSequence(SequenceReader):
+    """A reader whose frames are identified by the integers in their file names (`self._ids`,
+    in order) and stamped at a fixed capture rate (`fps`): formats without timestamps."""
+
+    fps: float = 30.0
+    _ids: list[int]
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def frame_id(self, index: int) -> int:
+        return self._ids[index]
+
+    def timestamp_s(self, index: int) -> float:
+        return self._ids[index] / self.fps

@@ -33,9 +33,9 @@ import numpy as np
 
 from ..depth_io import read_depth_png, read_rgb
 from ..frame import Frame, scale_K
-from .base import DatasetError, SequenceReader
+from .base import DatasetError, FixedRateSequence
 
-FPS = 30.0
+FPS = 30.0  # no timestamps in the format: frames are stamped at the capture rate
 DEPTH_SCALE = 1000.0
 DEFAULT_K_33 = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
 DEFAULT_SIZE_WH = (640, 480)
@@ -106,8 +106,9 @@ def _check_K(K: np.ndarray, path: Path) -> np.ndarray:
     return K
 
 
-class Open3DLayoutSequence(SequenceReader):
+class Open3DLayoutSequence(FixedRateSequence):
     format_name = "open3d"
+    fps = FPS
 
     def __init__(self, path, depth_scale: float = DEPTH_SCALE):
         super().__init__(path)
@@ -193,15 +194,6 @@ class Open3DLayoutSequence(SequenceReader):
         return _image_dir(path) is not None and \
             ((path / "depth").is_dir() or (path / "trajectory.log").is_file())
 
-    def __len__(self) -> int:
-        return len(self._ids)
-
-    def frame_id(self, index: int) -> int:
-        return self._ids[index]
-
-    def timestamp_s(self, index: int) -> float:
-        return self._ids[index] / FPS
-
     def K_for_size(self, size_wh: tuple[int, int]) -> np.ndarray:
         if self._K_size_wh is None or tuple(size_wh) == self._K_size_wh:
             return self.K_33.copy()
@@ -217,7 +209,7 @@ class Open3DLayoutSequence(SequenceReader):
             meta["depth_path"] = str(self._depth[index])
         pose = self._pose[index]
         return Frame(rgb_hw3=rgb, K_33=self.K_for_size((rgb.shape[1], rgb.shape[0])),
-                     world_T_cam=None if pose is None else pose.copy(), timestamp_s=fid / FPS,
+                     world_T_cam=None if pose is None else pose.copy(), timestamp_s=fid / self.fps,
                      frame_id=fid, depth_hw=depth, meta=meta)
 
     def info(self) -> dict:

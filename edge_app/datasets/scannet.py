@@ -36,9 +36,9 @@ import numpy as np
 
 from ..depth_io import FrameReadError, read_depth_png, read_rgb
 from ..frame import Frame, scale_K
-from .base import DatasetError, SequenceReader
+from .base import DatasetError, FixedRateSequence
 
-FPS = 30.0
+FPS = 30.0  # no timestamps in the format: frames are stamped at the capture rate
 DEPTH_SCALE = 1000.0
 _FLAT = re.compile(r"frame-(\d+)\.color\.(jpg|jpeg|png)$", re.IGNORECASE)
 _IMAGE_EXT = (".jpg", ".jpeg", ".png")
@@ -83,8 +83,9 @@ def png_size_wh(path: Path) -> Optional[tuple[int, int]]:
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
-class ScanNetSequence(SequenceReader):
+class ScanNetSequence(FixedRateSequence):
     format_name = "scannet"
+    fps = FPS
 
     def __init__(self, path, depth_scale: Optional[float] = None):
         super().__init__(path)
@@ -176,15 +177,6 @@ class ScanNetSequence(SequenceReader):
             return True
         return (path / "color").is_dir()
 
-    def __len__(self) -> int:
-        return len(self._ids)
-
-    def frame_id(self, index: int) -> int:
-        return self._ids[index]
-
-    def timestamp_s(self, index: int) -> float:
-        return self._ids[index] / FPS
-
     def depth_size_wh(self) -> Optional[tuple[int, int]]:
         """The depth resolution (from the first depth PNG's header), None without depth."""
         if self._depth_size_wh is None and self.has_depth:
@@ -224,7 +216,7 @@ class ScanNetSequence(SequenceReader):
         else:
             K = self.K_color_33
         return Frame(rgb_hw3=rgb, K_33=K.copy(), world_T_cam=self._read_pose(self._pose[index]),
-                     timestamp_s=fid / FPS, frame_id=fid, depth_hw=depth, meta=meta)
+                     timestamp_s=fid / self.fps, frame_id=fid, depth_hw=depth, meta=meta)
 
     def info(self) -> dict:
         out = super().info()

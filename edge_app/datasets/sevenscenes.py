@@ -16,7 +16,7 @@ import numpy as np
 from ..depth_io import FrameReadError, read_depth_png, read_rgb
 from ..frame import Frame
 from ..geometry import backproject_depth, project_to_depth, transform_points
-from .base import DatasetError, SequenceReader
+from .base import DatasetError, FixedRateSequence
 
 K_COLOR_33 = np.array([[525.0, 0, 320.0], [0, 525.0, 240.0], [0, 0, 1]])
 K_DEPTH_DEFAULT_33 = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
@@ -25,7 +25,7 @@ RGB_T_DEPTH = np.array([
     [-0.0027409311281316700, 0.99996302803027592, -0.0081504520778013286, 0.00010109636268061706],
     [0.0078819942130445332, 0.0081718328771890631, 0.99993554558014031, 0.0020318321729487039],
     [0, 0, 0, 1]])
-FPS = 30.0
+FPS = 30.0  # no timestamps in the format: frames are stamped at the capture rate
 _NAME = re.compile(r"frame-(\d+)\.color\.(png|jpg)$")
 
 
@@ -38,8 +38,9 @@ def register_depth_to_color(depth_hw: np.ndarray, K_depth_33: np.ndarray = K_DEP
     return project_to_depth(transform_points(rgb_T_depth, pts_depth), K_color_33, size_wh)
 
 
-class SevenScenesSequence(SequenceReader):
+class SevenScenesSequence(FixedRateSequence):
     format_name = "7scenes"
+    fps = FPS
 
     def __init__(self, path, register_depth: bool = True):
         super().__init__(path)
@@ -69,15 +70,6 @@ class SevenScenesSequence(SequenceReader):
     def detect(cls, path: Path) -> bool:
         return any(_NAME.match(p.name) for p in path.glob("frame-*.color.*")) and \
             not (path / "intrinsic").is_dir()
-
-    def __len__(self) -> int:
-        return len(self._ids)
-
-    def frame_id(self, index: int) -> int:
-        return self._ids[index]
-
-    def timestamp_s(self, index: int) -> float:
-        return self._ids[index] / FPS
 
     def _stem(self, index: int) -> Path:
         return self.path / f"frame-{self._color[index].name.split('-')[1].split('.')[0]}"
