@@ -141,3 +141,14 @@ def test_same_seed_same_faults(long_seq):
     assert [x[0] for x in a] == [x[0] for x in b]
     for (_, p), (_, q) in zip(a, b):
         np.testing.assert_array_equal(p, q)
+
+
+def test_simulated_camera_is_a_frame_source(long_seq):
+    from edge_app.source import FrameSource
+    cam = SimulatedCamera(long_seq)
+    assert isinstance(cam, FrameSource)
+    it = iter(cam)
+    next(it)
+    cam.close()
+    assert list(it) == [] and cam.stats["yielded"] == 1
+    cam.close()
