@@ -34,16 +34,23 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
             frames.append((d, K, f.world_T_cam))
     if not frames:
         raise ValueError(f"{seq.path}: no frame with a pose and depth to benchmark")
-    t_int, t_ren = [], []
-    m = TsdfMap()
-    for d, K, T in tqdm(frames, desc="integrate", unit="frame", disable=not progress):
-        t0 = time.perf_counter()
-        m.integrate(d, K, T)
-        t_int.append(time.perf_counter() - t0)
-    for d, K, T in tqdm(frames, desc="render", unit="frame", disable=not progress):
-        t0 = time.perf_counter()
-        m.render(K, T, size_wh, min_confidence=0.025)
-        t_ren.append(time.perf_counter() - t0)
+    # Two passes, each on a fresh map: the first ("cold") runs while the process's allocator
+    # and caches settle and was up to 2x slower here; the second is the steady state of a
+    # long-running pipeline and is what the goals are checked against.
+    passes = []
+    for name in ("cold", "steady"):
+        t_int, t_ren = [], []
+        m = TsdfMap()
+        for d, K, T in tqdm(frames, desc=f"integrate ({name})", unit="frame", disable=not progress):
+            t0 = time.perf_counter()
+            m.integrate(d, K, T)
+            t_int.append(time.perf_counter() - t0)
+        for d, K, T in tqdm(frames, desc=f"render ({name})", unit="frame", disable=not progress):
+            t0 = time.perf_counter()
+            m.render(K, T, size_wh, min_confidence=0.025)
+            t_ren.append(time.perf_counter() - t0)
+        passes.append((t_int, t_ren))
+    (cold_int, cold_ren), (t_int, t_ren) = passes
     t_mesh, t_save, t_load, t_first = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         store = MapStore(Path(tmp) / "maps")
@@ -69,6 +76,7 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
         "dataset": str(seq.path), "frames": len(frames), "size_wh": list(size_wh),
         "voxel_size_m": m.config.voxel_size_m, "blocks": m.num_blocks, "mesh_triangles": len(mesh.triangles),
         "integrate": _stats_ms(t_int), "render_with_confidence": _stats_ms(t_ren),
+        "cold_first_pass": {"integrate": _stats_ms(cold_int), "render_with_confidence": _stats_ms(cold_ren)},
         "mesh_extraction": _stats_ms(t_mesh), "save": _stats_ms(t_save), "load": _stats_ms(t_load),
         "load_and_first_render": _stats_ms(t_first), "map_file_bytes": int(map_bytes),
         "open3d_npz_bytes": int(npz_bytes), "size_ratio_vs_open3d_npz": round(map_bytes / npz_bytes, 4),
@@ -83,6 +91,9 @@ def format_bench_map(r: dict) -> str:
            f"{r['blocks']} blocks of 8³ x {r['voxel_size_m'] * 100:.0f} cm)",
            f"{'stage':<26}{'median ms':>10}{'p95 ms':>10}{'n':>6}", "-" * 52]
     out += [f"{name:<26}{s['median_ms']:>10.2f}{s['p95_ms']:>10.2f}{s['n']:>6}" for name, s in rows]
+    cold = r["cold_first_pass"]
+    out.append(f"(first pass in a fresh process: integrate {cold['integrate']['median_ms']:.2f} ms, "
+               f"render {cold['render_with_confidence']['median_ms']:.2f} ms median)")
     out.append(f"map file {r['map_file_bytes'] / 1e6:.2f} MB vs Open3D npz {r['open3d_npz_bytes'] / 1e6:.2f} MB "
                f"(ratio {r['size_ratio_vs_open3d_npz']:.3f})")
     return "\n".join(out)

@@ -323,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from .alloc import tune_allocator
+    tune_allocator()
     from .datasets.base import DatasetError
     from .depth_io import FrameReadError
     from .map_store import MapStoreError

@@ -89,3 +89,11 @@ def test_bench_map_prints_and_writes_json(room_seq, tmp_path, capsys):
     for k in ("integrate", "render_with_confidence", "mesh_extraction", "save", "load", "load_and_first_render"):
         assert r[k]["median_ms"] > 0 and r[k]["p95_ms"] >= r[k]["median_ms"]
     assert 0 < r["size_ratio_vs_open3d_npz"] < 0.125
+
+
+def test_allocator_tuning_applies_on_glibc():
+    import platform
+    from edge_app.alloc import tune_allocator
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt tuning is glibc-only")
+    assert tune_allocator() is True
