@@ -30,3 +30,12 @@ def tune_allocator() -> bool:
     ok &= mallopt(M_TRIM_THRESHOLD, 512 * 1024 * 1024)
     ok &= mallopt(M_TOP_PAD, 64 * 1024 * 1024)
     return bool(ok)
+
+
+def release_memory() -> None:
+    """Give freed heap memory back to the system (glibc `malloc_trim`) after a large job."""
+    name = ctypes.util.find_library("c")
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError, TypeError):
+        pass

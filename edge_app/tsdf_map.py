@@ -220,8 +220,8 @@ class TsdfMap:
     # ------------------------------------------------------------------ rendering
     def render(self, K_33: np.ndarray, world_T_cam: np.ndarray, size_wh: tuple[int, int] = (256, 192),
                min_confidence: float = 0.0, depth_max_m: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
-        """Depth hint (float32 metres, 0 where nothing) and confidence (the voxel weight at the
-        rendered point, trilinear, 0 where nothing) seen from `world_T_cam` with `K_33` for
+        """Depth hint (float32 metres, 0 where nothing) and confidence (the weight of the voxel
+        at the rendered point, 0 where nothing) seen from `world_T_cam` with `K_33` for
         `size_wh`. Pixels with confidence below `min_confidence` get no hint (0, 0)."""
         w, h = size_wh
         if self.num_blocks == 0:
@@ -246,15 +246,18 @@ class TsdfMap:
             # full size: a 1/8-size warm-up made the next cast stall).
             cast(np.concatenate([blocks] * 3), ["depth"])
             self._fragment_capacity = 3 * fragments
-        result = cast(blocks, ["depth", "index", "interp_ratio"])
-        depth = result["depth"].numpy().reshape(h, w).astype(np.float32)
-        index = result["index"].numpy().reshape(h, w, 8)
-        ratio = result["interp_ratio"].numpy().reshape(h, w, 8)
-        weight_flat = self.vbg.attribute("weight").numpy().reshape(-1)
-        conf = (weight_flat.take(index.astype(np.int64)) * ratio).sum(-1).astype(np.float32)
+        depth = cast(blocks, ["depth"])["depth"].numpy().reshape(h, w).astype(np.float32)
         hit = (depth > 0) & np.isfinite(depth)
-        conf[~hit] = 0
         depth[~hit] = 0
+        # confidence: the weight of the voxel nearest to each back-projected hit (a hash lookup
+        # per hit is 3 ms cheaper here than Open3D's trilinear index/ratio outputs)
+        conf = np.zeros((h, w), np.float32)
+        v, u = np.nonzero(hit)
+        z = depth[v, u].astype(np.float64)
+        pts_cam = np.stack([(u - K_33[0, 2]) * z / K_33[0, 0], (v - K_33[1, 2]) * z / K_33[1, 1], z], 1)
+        world_T = np.asarray(world_T_cam, dtype=np.float64)
+        conf[v, u] = self.sample_weight(_rotate(pts_cam.astype(np.float32), world_T[:3, :3].astype(np.float32))
+                                        + world_T[:3, 3].astype(np.float32))
         if min_confidence > 0:
             low = conf < min_confidence
             depth[low] = 0
@@ -312,6 +315,8 @@ class TsdfMap:
         """Nearest-voxel weight (0..1) at world points; 0 where no block is allocated."""
         cfg = self.config
         res = cfg.block_resolution
+        if len(pts_world_n3) == 0:
+            return np.zeros(0, np.float32)
         vox = np.rint(np.asarray(pts_world_n3) / cfg.voxel_size_m - cfg.sample_offset_vox).astype(np.int64)
         keys = np.floor_divide(vox, res)
         local = vox - keys * res

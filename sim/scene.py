@@ -34,6 +34,12 @@ drawn again.
 
 Everything is deterministic per seed (numpy `default_rng` streams derived from the seed; Open3D's
 ray casting is deterministic; files are written in order by one background thread).
+
+Cost at 640x480 on this project's 2-core CPU machines: ~70 ms of CPU per frame, of which the
+full-image Open3D ray cast (both cores, holds the GIL) is ~45, the numpy/OpenCV shading ~11
+and the JPEG + 16-bit PNG encoding and writing ~12 (a background thread); about 1-2 s of
+set-up per scene (texture atlas, light baking, path planning). That is 20-23 frames/s end to
+end on an idle machine (`stats["fps_rendered"]`), less when other jobs share the cores.
 """
 from __future__ import annotations
 
@@ -50,6 +56,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from edge_app.alloc import release_memory, tune_allocator
 from edge_app.datasets.own import SequenceWriter
 from edge_app.frame import Frame
 
@@ -1484,32 +1491,6 @@ def _pose(p: np.ndarray, forward: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 # public API
 
-def _tune_malloc() -> bool:
-    """Keep freed memory in the heap (glibc only). Open3D allocates fresh result arrays for
-    every ray cast; with glibc's defaults each frame's ~10 MB come back as new pages, and the
-    page faults cost more than the shading (measured here: 322k vs 42k minor faults per 240
-    frames at 640x480, ~20 % of the frame time). Process-wide and harmless otherwise; returns
-    False where it does not apply."""
-    try:
-        import ctypes
-        libc = ctypes.CDLL("libc.so.6")
-        M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
-        ok = libc.mallopt(M_MMAP_THRESHOLD, 32 * 1024 * 1024)
-        ok &= libc.mallopt(M_TRIM_THRESHOLD, 256 * 1024 * 1024)
-        ok &= libc.mallopt(M_TOP_PAD, 64 * 1024 * 1024)
-        return bool(ok)
-    except (OSError, AttributeError):
-        return False
-
-
-def _trim_malloc() -> None:
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
-
-
 def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), textures_dir=None,
                    speed: float = 1.0, fps: float = 30.0, noise: bool = True, progress: bool = True,
                    overwrite: bool = False) -> dict:
@@ -1557,7 +1538,7 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         raise ValueError(f"seed must be >= 0, got {seed}")
 
     out = Path(out_dir)
-    _tune_malloc()
+    tune_allocator()  # ~20 % of frame time went to page faults of fresh ray-cast buffers
     writer = SequenceWriter(out, name=out.name, source=f"{GENERATOR} {GENERATOR_VERSION} seed={seed}",
                             rgb_ext=".jpg", jpeg_quality=95, overwrite=overwrite)
     bar = None
@@ -1605,7 +1586,7 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         if bar is not None:
             bar.close()
     t_end = time.perf_counter()
-    _trim_malloc()
+    release_memory()
     seconds = t_end - t_start
     stats = {
         "frames": int(frames),
