@@ -244,7 +244,12 @@ class TsdfMap:
             # than it holds, grows it but returns that call's image empty or in part. Grow it
             # ahead of need with a throw-away cast over the blocks listed three times (at the
             # full size: a 1/8-size warm-up made the next cast stall).
-            cast(np.concatenate([blocks] * 3), ["depth"])
+            level = o3d.utility.get_verbosity_level()
+            o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # its growth warning is expected
+            try:
+                cast(np.concatenate([blocks] * 3), ["depth"])
+            finally:
+                o3d.utility.set_verbosity_level(level)
             self._fragment_capacity = 3 * fragments
         depth = cast(blocks, ["depth"])["depth"].numpy().reshape(h, w).astype(np.float32)
         hit = (depth > 0) & np.isfinite(depth)
