@@ -2,14 +2,15 @@
 #   make demo   set up, then run the demo (synthetic room replayed through the simulated camera)
 #   make test   set up, then run the whole test suite
 # Set-up: the system library libusb-1.0 (open3d and depthai need it), a virtual environment in
-# .venv, and this package with its dev extra. A stamp keyed on setup.cfg skips reinstalling.
+# .venv, and this package with its dev and train extras (torch 2.13.0 CPU, onnx).
+# A stamp keyed on setup.cfg and this file skips reinstalling.
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.installed-$(shell cksum setup.cfg | cut -d' ' -f1)
+STAMP  := $(VENV)/.installed-$(shell cat setup.cfg Makefile | cksum | cut -d' ' -f1)
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: setup system demo test bench clean
+.PHONY: setup system demo test clean
 setup: system $(STAMP)
 
 system:
@@ -18,10 +19,10 @@ system:
 	  $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0; \
 	fi
 
-$(STAMP): setup.cfg
+$(STAMP): setup.cfg Makefile
 	@[ -x $(PY) ] || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,train]'
 	@rm -f $(VENV)/.installed-*; touch $@
 
 demo: setup

@@ -1,0 +1,224 @@
+"""The DoubleTake network in torch (training only; the runtime uses the exported ONNX graphs).
+
+Structure (DESIGN.md §3): a matching encoder shared by the current and the source frames, an
+image-encoder pyramid of the current frame, a plane-sweep feature volume with per-(pixel, plane)
+metadata reduced by the matching MLP, the Hint MLP on [score, |hint - plane|, confidence], and a
+2D U-Net over the cost volume (planes as channels) with multi-scale log-depth outputs.
+
+Units: metres; poses `world_T_cam` 4x4 (OpenCV axes); K in pixels of the *input* image.
+Encoders are plain conv stacks trained from scratch (no pretrained weights exist here); the
+`paper` config keeps the paper's sizes, `edge` is the CPU one (sizes chosen from
+`models.bench_warp`: 4 sources x 32 planes at 1/4 of 256x192 warp in about 23 ms).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    name: str
+    image_wh: tuple[int, int]          # input size (W, H)
+    sources: int
+    planes: int
+    min_depth_m: float = 0.25
+    max_depth_m: float = 5.0
+    feat_channels: int = 16            # matching features
+    stem_channels: int = 64
+    match_hidden: int = 128            # matching MLP hidden width
+    hint_hidden: int = 12
+    pyramid: tuple[int, ...] = (24, 48, 64, 160, 256)   # image encoder, strides 2..32
+    cv_channels: tuple[int, ...] = (64, 128, 256, 384)  # cost-volume encoder, strides 4..32
+    dec_channels: tuple[int, ...] = (256, 128, 64, 64)  # decoder, strides 16..2
+
+    @property
+    def metadata_dim(self) -> int:
+        """Per (pixel, plane): S+1 feature vectors, per source validity, depth, dot, ray cosine,
+        ray direction and 3 pose distances; the plane depth; the current ray direction."""
+        s, c = self.sources, self.feat_channels
+        return c * (s + 1) + s * (1 + 1 + 1 + 1 + 3 + 3) + 1 + 3
+
+
+CONFIGS = {
+    "paper": NetConfig("paper", (512, 384), sources=7, planes=64),
+    "edge": NetConfig("edge", (256, 192), sources=4, planes=32, stem_channels=32, match_hidden=32,
+                      pyramid=(16, 24, 40, 80, 128), cv_channels=(48, 64, 96, 128),
+                      dec_channels=(96, 64, 48, 32)),
+}
+assert CONFIGS["paper"].metadata_dim == 202
+
+
+def conv(cin, cout, k=3, s=1):
+    return nn.Conv2d(cin, cout, k, s, k // 2)
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block; `norm=False` for the cost-volume U-Net (no normalisation there)."""
+
+    def __init__(self, cin, cout, stride=1, norm=True):
+        super().__init__()
+        Norm = nn.BatchNorm2d if norm else nn.Identity
+        self.c1, self.n1 = conv(cin, cout, 3, stride), Norm(cout)
+        self.c2, self.n2 = conv(cout, cout), Norm(cout)
+        self.skip = None if (cin == cout and stride == 1) else nn.Sequential(conv(cin, cout, 1, stride), Norm(cout))
+
+    def forward(self, x):
+        y = F.relu(self.n1(self.c1(x)))
+        y = self.n2(self.c2(y))
+        return F.relu(y + (x if self.skip is None else self.skip(x)))
+
+
+class MatchingEncoder(nn.Module):
+    """ResNet-18 stem + first stage (stride 4), 1x1 to 128, IN, LeakyReLU, 3x3 to C, IN."""
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        c = cfg.stem_channels
+        self.stem = nn.Sequential(nn.Conv2d(3, c, 7, 2, 3), nn.BatchNorm2d(c), nn.ReLU(), nn.MaxPool2d(3, 2, 1))
+        self.stage = nn.Sequential(BasicBlock(c, c), BasicBlock(c, c))
+        self.head = nn.Sequential(nn.Conv2d(c, 128, 1), nn.InstanceNorm2d(128), nn.LeakyReLU(0.2),
+                                  conv(128, cfg.feat_channels), nn.InstanceNorm2d(cfg.feat_channels))
+
+    def forward(self, rgb):
+        return self.head(self.stage(self.stem(rgb)))
+
+
+class ImageEncoder(nn.Module):
+    """Feature pyramid of the current frame at strides 2, 4, 8, 16, 32."""
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        chans = (3,) + tuple(cfg.pyramid)
+        self.stages = nn.ModuleList(BasicBlock(chans[i], chans[i + 1], stride=2) for i in range(5))
+
+    def forward(self, rgb):
+        feats, x = [], rgb
+        for stage in self.stages:
+            x = stage(x)
+            feats.append(x)
+        return feats
+
+
+def plane_depths(cfg: NetConfig) -> torch.Tensor:
+    return torch.exp(torch.linspace(math.log(cfg.min_depth_m), math.log(cfg.max_depth_m), cfg.planes))
+
+
+def feature_volume(cfg: NetConfig, cur_f, src_f, K_cv, world_T_cur, world_T_src):
+    """Metadata volume (B, M, D, h, w) for current features (B,C,h,w), source features
+    (B,S,C,h,w), K at the cost-volume size (B,3,3) and poses (B,4,4), (B,S,4,4)."""
+    B, C, h, w = cur_f.shape
+    S, D = src_f.shape[1], cfg.planes
+    dev, dt = cur_f.device, cur_f.dtype
+    depths = plane_depths(cfg).to(dev, dt)                                     # D
+    v, u = torch.meshgrid(torch.arange(h, device=dev, dtype=dt), torch.arange(w, device=dev, dtype=dt), indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], 0).reshape(3, -1)            # 3, hw
+    rays = torch.linalg.inv(K_cv) @ pix                                       # B,3,hw (z = 1)
+    ray_dir = F.normalize(rays, dim=1)
+    pts = rays[:, None] * depths[None, :, None, None]                          # B,D,3,hw
+    src_T_cur = torch.linalg.inv(world_T_src) @ world_T_cur[:, None]          # B,S,4,4
+    R, t = src_T_cur[..., :3, :3], src_T_cur[..., :3, 3]
+    p_src = torch.einsum("bsij,bdjn->bsdin", R, pts) + t[:, :, None, :, None]  # B,S,D,3,hw
+    z = p_src[:, :, :, 2]
+    valid = (z > 1e-3).to(dt)
+    zc = z.clamp(min=1e-3)
+    uv = torch.einsum("bij,bsdjn->bsdin", K_cv[:, :2], p_src / zc[:, :, :, None])[:, :, :, :2]  # B,S,D,2,hw
+    grid = torch.stack([uv[:, :, :, 0] / (w - 1) * 2 - 1, uv[:, :, :, 1] / (h - 1) * 2 - 1], -1)  # B,S,D,hw,2
+    inside = ((grid.abs() <= 1).all(-1)).to(dt)
+    warped = F.grid_sample(src_f.reshape(B * S, C, h, w), grid.reshape(B * S, D * h, w, 2),
+                           mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = warped.reshape(B, S, C, D, h, w)
+    cur = cur_f[:, None, :, None]                                              # B,1,C,1,h,w
+    dot = (warped * cur).sum(2) / C                                           # B,S,D,h,w
+    src_rays = F.normalize(p_src, dim=3)                                       # ray in the source camera
+    ray_src_world = torch.einsum("bsij,bsdjn->bsdin", world_T_src[..., :3, :3], src_rays)
+    ray_cur_world = torch.einsum("bij,bjn->bin", world_T_cur[:, :3, :3], ray_dir)
+    cos = (ray_src_world * ray_cur_world[:, None, None]).sum(3)               # B,S,D,hw
+    rel = src_T_cur
+    r = torch.sqrt((2 * (1 - torch.clamp(rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2], max=3) / 3)).clamp(min=0))
+    tr = rel[..., :3, 3].norm(dim=-1)
+    pose = torch.stack([torch.sqrt(tr ** 2 + r ** 2), r, tr], 2)              # B,S,3
+    shape = (B, S, -1, D, h, w)
+    per_src = torch.cat([
+        warped, (valid * inside).reshape(B, S, 1, D, h, w), z.reshape(B, S, 1, D, h, w),
+        dot[:, :, None], cos.reshape(B, S, 1, D, h, w),
+        ray_src_world.permute(0, 1, 3, 2, 4).reshape(shape),
+        pose[..., None, None, None].expand(B, S, 3, D, h, w)], 2).reshape(B, -1, D, h, w)
+    common = torch.cat([
+        cur_f[:, :, None].expand(B, C, D, h, w),
+        depths[None, None, :, None, None].expand(B, 1, D, h, w),
+        ray_cur_world.reshape(B, 3, 1, h, w).expand(B, 3, D, h, w)], 1)
+    return torch.cat([common, per_src], 1)
+
+
+class DoubleTake(nn.Module):
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.matching = MatchingEncoder(cfg)
+        self.image = ImageEncoder(cfg)
+        m = cfg.metadata_dim
+        self.match_mlp = nn.Sequential(nn.Conv3d(m, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
+                                       nn.Conv3d(cfg.match_hidden, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
+                                       nn.Conv3d(cfg.match_hidden, 1, 1))
+        hh = cfg.hint_hidden
+        self.hint_mlp = nn.Sequential(nn.Conv3d(3, hh, 1), nn.LeakyReLU(0.2), nn.Conv3d(hh, hh, 1),
+                                      nn.LeakyReLU(0.2), nn.Conv3d(hh, 1, 1))
+        cv, py, dec = cfg.cv_channels, cfg.pyramid, cfg.dec_channels
+        # cost-volume encoder: stride 4 (planes as channels + image features), then three
+        # stride-2 stages, each fused with the image features of its stride
+        self.cv_in = BasicBlock(cfg.planes + py[1], cv[0], norm=False)
+        self.cv_down = nn.ModuleList(BasicBlock(cv[i - 1], cv[i], stride=2, norm=False) for i in range(1, 4))
+        self.cv_fuse = nn.ModuleList(BasicBlock(cv[i] + py[i + 1], cv[i], norm=False) for i in range(1, 4))
+        skips = (cv[2], cv[1], cv[0], py[0])            # strides 16, 8, 4, 2
+        prev = (cv[3],) + tuple(dec[:3])
+        self.dec = nn.ModuleList(BasicBlock(prev[i] + skips[i], dec[i], norm=False) for i in range(4))
+        self.heads = nn.ModuleList(conv(dec[i], 1) for i in range(4))
+
+    def encode(self, rgb):
+        """Matching features of one image batch (B,3,H,W) -> (B,C,H/4,W/4): cached per keyframe."""
+        return self.matching(rgb)
+
+    def forward(self, cur_rgb, src_rgb, K, world_T_cur, world_T_src, hint_depth=None, hint_conf=None):
+        """cur_rgb (B,3,H,W) normalised, src_rgb (B,S,3,H,W), K (B,3,3) for the input size,
+        poses (B,4,4) / (B,S,4,4), hint depth and confidence (B,1,H/2,W/2) or None.
+        Returns log depths at strides 16, 8, 4, 2 (B,1,h,w each), finest last."""
+        cfg = self.cfg
+        B, S = src_rgb.shape[:2]
+        cur_f = self.encode(cur_rgb)
+        src_f = self.encode(src_rgb.flatten(0, 1)).reshape(B, S, *cur_f.shape[1:])
+        K_cv = K.clone()
+        K_cv[:, :2] = K[:, :2] / 4
+        K_cv[:, :2, 2] = (K[:, :2, 2] + 0.5) / 4 - 0.5
+        vol = feature_volume(cfg, cur_f, src_f, K_cv, world_T_cur, world_T_src)
+        score = self.match_mlp(vol)                                            # B,1,D,h,w
+        D, h, w = score.shape[2:]
+        if hint_depth is None:
+            hint_depth = torch.zeros(B, 1, 2 * h, 2 * w, device=score.device)
+            hint_conf = torch.zeros_like(hint_depth)
+        hd = F.interpolate(hint_depth, size=(h, w), mode="nearest")
+        hc = F.interpolate(hint_conf, size=(h, w), mode="nearest")
+        has = (hd > 0).to(score.dtype)
+        planes = plane_depths(cfg).to(score)[None, None, :, None, None]
+        diff = has[:, :, None] * (hd[:, :, None] - planes).abs() + (1 - has[:, :, None]) * -1.0
+        conf = has[:, :, None] * hc[:, :, None]
+        cost = self.hint_mlp(torch.cat([score, diff.expand_as(score), conf.expand_as(score)], 1))[:, 0]
+        img = self.image(cur_rgb)                                              # strides 2..32
+        x = self.cv_in(torch.cat([cost, img[1]], 1))
+        enc = [x]
+        for down, fuse, feat in zip(self.cv_down, self.cv_fuse, img[2:]):
+            x = down(x)
+            x = fuse(torch.cat([x, F.interpolate(feat, size=x.shape[-2:], mode="nearest")], 1))
+            enc.append(x)
+        skips = [enc[2], enc[1], enc[0], img[0]]
+        lo, hi = math.log(cfg.min_depth_m), math.log(cfg.max_depth_m)
+        outs = []
+        for i in range(4):
+            x = F.interpolate(x, size=skips[i].shape[-2:], mode="nearest")
+            x = self.dec[i](torch.cat([x, skips[i]], 1))
+            outs.append(lo + (hi - lo) * torch.sigmoid(self.heads[i](x)))
+        return outs

@@ -1,0 +1,80 @@
+"""The torch DoubleTake network (training side): shapes, the plane-sweep geometry, hint coding."""
+import pytest
+
+torch = pytest.importorskip("torch", reason="torch is the `train` extra; `make test` installs it")
+
+from models.network import CONFIGS, DoubleTake, feature_volume, plane_depths  # noqa: E402
+
+
+def test_paper_metadata_is_202_values_and_edge_is_smaller():
+    assert CONFIGS["paper"].metadata_dim == 202
+    assert CONFIGS["edge"].metadata_dim < 202 and CONFIGS["edge"].sources == 4
+    d = plane_depths(CONFIGS["paper"])
+    assert d[0].item() == pytest.approx(0.25) and d[-1].item() == pytest.approx(5.0) and len(d) == 64
+    assert torch.allclose(d[1:] / d[:-1], (d[1] / d[0]).expand(63))  # log-spaced
+
+
+def _identity_batch(cfg, S, tx=None):
+    W, H = cfg.image_wh
+    K = torch.tensor([[0.8 * W, 0, (W - 1) / 2], [0, 0.8 * W, (H - 1) / 2], [0, 0, 1.0]])[None]
+    cur = torch.eye(4)[None]
+    src = torch.eye(4).repeat(1, S, 1, 1)
+    if tx is not None:
+        src[:, :, 0, 3] = tx
+    return K, cur, src
+
+
+def test_edge_forward_shapes_and_gradients():
+    cfg = CONFIGS["edge"]
+    torch.manual_seed(0)
+    net = DoubleTake(cfg)
+    W, H = cfg.image_wh
+    K, cur, src = _identity_batch(cfg, cfg.sources, torch.linspace(-0.2, 0.2, cfg.sources))
+    outs = net(torch.randn(2, 3, H, W), torch.randn(2, cfg.sources, 3, H, W), K.repeat(2, 1, 1),
+               cur.repeat(2, 1, 1), src.repeat(2, 1, 1, 1))
+    assert [tuple(o.shape) for o in outs] == [(2, 1, H // s, W // s) for s in (16, 8, 4, 2)]
+    lo, hi = torch.log(torch.tensor(cfg.min_depth_m)), torch.log(torch.tensor(cfg.max_depth_m))
+    assert all(((o >= lo) & (o <= hi)).all() for o in outs)
+    sum(o.mean() for o in outs).backward()
+    assert net.hint_mlp[0].weight.grad is not None and net.matching.head[0].weight.grad.abs().sum() > 0
+
+
+def test_no_hint_is_coded_as_minus_one_and_zero_confidence():
+    cfg = CONFIGS["edge"]
+    torch.manual_seed(1)
+    net = DoubleTake(cfg).eval()
+    W, H = cfg.image_wh
+    K, cur, src = _identity_batch(cfg, cfg.sources, torch.linspace(-0.2, 0.2, cfg.sources))
+    x = (torch.randn(1, 3, H, W), torch.randn(1, cfg.sources, 3, H, W), K, cur, src)
+    with torch.no_grad():
+        a = net(*x)[-1]
+        b = net(*x, torch.zeros(1, 1, H // 2, W // 2), torch.rand(1, 1, H // 2, W // 2))[-1]
+        c = net(*x, torch.full((1, 1, H // 2, W // 2), 1.5), torch.ones(1, 1, H // 2, W // 2))[-1]
+    assert torch.equal(a, b)          # depth 0 = no hint, whatever the confidence says
+    assert not torch.allclose(a, c)   # a hint changes the prediction
+
+
+def test_plane_sweep_finds_the_true_depth():
+    """A source camera moved sideways sees the current features shifted by the disparity
+    f*t/d: the warped features match the current ones best at the plane of the true depth."""
+    cfg = CONFIGS["edge"]
+    torch.manual_seed(2)
+    w, h = 64, 48
+    K_cv = torch.tensor([[40.0, 0, 31.5], [0, 40.0, 23.5], [0, 0, 1]])[None]
+    planes = plane_depths(cfg)
+    j = 12
+    d_true = planes[j].item()
+    shift = 3                                           # pixels at the cost-volume size
+    tx = shift * d_true / 40.0
+    base = torch.randn(1, cfg.feat_channels, h, w + 8)
+    cur_f = base[..., 4:4 + w]
+    # source camera at x = +tx: a point at depth d appears `shift` pixels further left
+    src_f = base[..., 4 + shift:4 + shift + w][:, None].repeat(1, 1, 1, 1, 1)
+    world_T_src = torch.eye(4)[None, None].clone()
+    world_T_src[0, 0, 0, 3] = tx
+    c = cfg.__class__(**{**cfg.__dict__, "sources": 1})
+    vol = feature_volume(c, cur_f, src_f, K_cv, torch.eye(4)[None], world_T_src)
+    C = cfg.feat_channels
+    warped = vol[:, C + 4:C + 4 + C]                    # per-source block starts after cur feats, depth, ray
+    err = (warped - cur_f[:, :, None]).abs().mean(dim=(0, 1, 3))[:, 8:-8].mean(-1)  # per plane
+    assert int(err.argmin()) == j and err[j] < 1e-4
