@@ -108,19 +108,27 @@ def plane_depths(cfg: NetConfig) -> torch.Tensor:
     return torch.exp(torch.linspace(math.log(cfg.min_depth_m), math.log(cfg.max_depth_m), cfg.planes))
 
 
-def feature_volume(cfg: NetConfig, cur_f, src_f, K_cv, world_T_cur, world_T_src):
+def sweep_geometry(K_cv, world_T_cur, world_T_src) -> dict:
+    """What the plane sweep needs from K (at the cost-volume size, B,3,3) and the poses
+    (B,4,4), (B,S,4,4): computed on the host at run time (matrix inverses do not export to
+    ONNX), in torch during training."""
+    return {"K_cv": K_cv, "invK_cv": torch.linalg.inv(K_cv),
+            "src_T_cur": torch.linalg.inv(world_T_src) @ world_T_cur[:, None],
+            "world_R_cur": world_T_cur[:, :3, :3], "world_R_src": world_T_src[..., :3, :3]}
+
+
+def feature_volume(cfg: NetConfig, cur_f, src_f, K_cv, invK_cv, src_T_cur, world_R_cur, world_R_src):
     """Metadata volume (B, M, D, h, w) for current features (B,C,h,w), source features
-    (B,S,C,h,w), K at the cost-volume size (B,3,3) and poses (B,4,4), (B,S,4,4)."""
+    (B,S,C,h,w) and the `sweep_geometry` tensors."""
     B, C, h, w = cur_f.shape
     S, D = src_f.shape[1], cfg.planes
     dev, dt = cur_f.device, cur_f.dtype
     depths = plane_depths(cfg).to(dev, dt)                                     # D
     v, u = torch.meshgrid(torch.arange(h, device=dev, dtype=dt), torch.arange(w, device=dev, dtype=dt), indexing="ij")
     pix = torch.stack([u, v, torch.ones_like(u)], 0).reshape(3, -1)            # 3, hw
-    rays = torch.linalg.inv(K_cv) @ pix                                       # B,3,hw (z = 1)
+    rays = invK_cv @ pix                                                      # B,3,hw (z = 1)
     ray_dir = F.normalize(rays, dim=1)
     pts = rays[:, None] * depths[None, :, None, None]                          # B,D,3,hw
-    src_T_cur = torch.linalg.inv(world_T_src) @ world_T_cur[:, None]          # B,S,4,4
     R, t = src_T_cur[..., :3, :3], src_T_cur[..., :3, 3]
     p_src = torch.einsum("bsij,bdjn->bsdin", R, pts) + t[:, :, None, :, None]  # B,S,D,3,hw
     z = p_src[:, :, :, 2]
@@ -135,8 +143,8 @@ def feature_volume(cfg: NetConfig, cur_f, src_f, K_cv, world_T_cur, world_T_src)
     cur = cur_f[:, None, :, None]                                              # B,1,C,1,h,w
     dot = (warped * cur).sum(2) / C                                           # B,S,D,h,w
     src_rays = F.normalize(p_src, dim=3)                                       # ray in the source camera
-    ray_src_world = torch.einsum("bsij,bsdjn->bsdin", world_T_src[..., :3, :3], src_rays)
-    ray_cur_world = torch.einsum("bij,bjn->bin", world_T_cur[:, :3, :3], ray_dir)
+    ray_src_world = torch.einsum("bsij,bsdjn->bsdin", world_R_src, src_rays)
+    ray_cur_world = torch.einsum("bij,bjn->bin", world_R_cur, ray_dir)
     cos = (ray_src_world * ray_cur_world[:, None, None]).sum(3)               # B,S,D,hw
     rel = src_T_cur
     r = torch.sqrt((2 * (1 - torch.clamp(rel[..., 0, 0] + rel[..., 1, 1] + rel[..., 2, 2], max=3) / 3)).clamp(min=0))
@@ -153,6 +161,14 @@ def feature_volume(cfg: NetConfig, cur_f, src_f, K_cv, world_T_cur, world_T_src)
         depths[None, None, :, None, None].expand(B, 1, D, h, w),
         ray_cur_world.reshape(B, 3, 1, h, w).expand(B, 3, D, h, w)], 1)
     return torch.cat([common, per_src], 1)
+
+
+def cost_volume_K(K):
+    """K (B,3,3) of the input image rescaled to the 1/4 cost-volume size (pixel centres)."""
+    K_cv = K.clone()
+    K_cv[:, :2] = K[:, :2] / 4
+    K_cv[:, :2, 2] = (K[:, :2, 2] + 0.5) / 4 - 0.5
+    return K_cv
 
 
 class DoubleTake(nn.Module):
@@ -187,14 +203,19 @@ class DoubleTake(nn.Module):
         """cur_rgb (B,3,H,W) normalised, src_rgb (B,S,3,H,W), K (B,3,3) for the input size,
         poses (B,4,4) / (B,S,4,4), hint depth and confidence (B,1,H/2,W/2) or None.
         Returns log depths at strides 16, 8, 4, 2 (B,1,h,w each), finest last."""
-        cfg = self.cfg
         B, S = src_rgb.shape[:2]
         cur_f = self.encode(cur_rgb)
         src_f = self.encode(src_rgb.flatten(0, 1)).reshape(B, S, *cur_f.shape[1:])
-        K_cv = K.clone()
-        K_cv[:, :2] = K[:, :2] / 4
-        K_cv[:, :2, 2] = (K[:, :2, 2] + 0.5) / 4 - 0.5
-        vol = feature_volume(cfg, cur_f, src_f, K_cv, world_T_cur, world_T_src)
+        geom = sweep_geometry(cost_volume_K(K), world_T_cur, world_T_src)
+        return self.predict(cur_rgb, cur_f, src_f, geom, hint_depth, hint_conf)
+
+    def predict(self, cur_rgb, cur_f, src_f, geom: dict, hint_depth=None, hint_conf=None):
+        """Everything after the matching encoder: the per-keyframe graph at run time, fed with
+        cached source features and host-computed `sweep_geometry`."""
+        cfg = self.cfg
+        B = cur_rgb.shape[0]
+        vol = feature_volume(cfg, cur_f, src_f, geom["K_cv"], geom["invK_cv"], geom["src_T_cur"],
+                             geom["world_R_cur"], geom["world_R_src"])
         score = self.match_mlp(vol)                                            # B,1,D,h,w
         D, h, w = score.shape[2:]
         if hint_depth is None:

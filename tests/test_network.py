@@ -3,7 +3,7 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="torch is the `train` extra; `make test` installs it")
 
-from models.network import CONFIGS, DoubleTake, feature_volume, plane_depths  # noqa: E402
+from models.network import CONFIGS, DoubleTake, feature_volume, plane_depths, sweep_geometry  # noqa: E402
 
 
 def test_paper_metadata_is_202_values_and_edge_is_smaller():
@@ -73,8 +73,31 @@ def test_plane_sweep_finds_the_true_depth():
     world_T_src = torch.eye(4)[None, None].clone()
     world_T_src[0, 0, 0, 3] = tx
     c = cfg.__class__(**{**cfg.__dict__, "sources": 1})
-    vol = feature_volume(c, cur_f, src_f, K_cv, torch.eye(4)[None], world_T_src)
+    g = sweep_geometry(K_cv, torch.eye(4)[None], world_T_src)
+    vol = feature_volume(c, cur_f, src_f, g["K_cv"], g["invK_cv"], g["src_T_cur"], g["world_R_cur"], g["world_R_src"])
     C = cfg.feat_channels
     warped = vol[:, C + 4:C + 4 + C]                    # per-source block starts after cur feats, depth, ray
     err = (warped - cur_f[:, :, None]).abs().mean(dim=(0, 1, 3))[:, 8:-8].mean(-1)  # per plane
     assert int(err.argmin()) == j and err[j] < 1e-4
+
+
+def test_onnx_export_matches_torch(tmp_path):
+    """Both exported graphs agree with torch to 1e-3 in log depth (fp32, onnxruntime CPU)."""
+    import numpy as np
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnx", reason="onnx is the `train` extra")
+    from models.export import PREDICT_INPUTS, _Predict, example_inputs, export
+    torch.manual_seed(3)
+    net = DoubleTake(CONFIGS["edge"]).eval()
+    paths = export(net, tmp_path)
+    ex = example_inputs(net)
+    enc = ort.InferenceSession(str(paths["encoder"]), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        ref_f = net.matching(ex["cur_rgb"]).numpy()
+        ref = _Predict(net)(*[ex[k] for k in PREDICT_INPUTS]).numpy()
+    got_f = enc.run(None, {"rgb": ex["cur_rgb"].numpy()})[0]
+    assert np.abs(got_f - ref_f).max() < 1e-3
+    pred = ort.InferenceSession(str(paths["predict"]), providers=["CPUExecutionProvider"])
+    got = pred.run(None, {k: ex[k].numpy() for k in PREDICT_INPUTS})[0]
+    assert got.shape == (1, 1, 96, 128)
+    assert np.abs(got - ref).max() < 1e-3
