@@ -48,7 +48,7 @@ def _replay(seq: OwnSequence, pred_dir: Path, faults: str, quiet: bool) -> dict:
             "replay_fps": cam.stats["yielded"] / max(time.monotonic() - t0, 1e-9), "stats": cam.stats}
 
 
-def _map_stage(seq: OwnSequence, out: Path, quiet: bool) -> dict:
+def _map_stage(seq: OwnSequence, out: Path) -> dict:
     """Fuse every 5th frame's ground truth into a TSDF, save it as the demo location, render a
     hint at every 10th pose, export the mesh and score it against the scene's reference mesh."""
     from .fuse import depth_for_fusion
@@ -56,6 +56,7 @@ def _map_stage(seq: OwnSequence, out: Path, quiet: bool) -> dict:
     from .metrics import mesh_metrics
     from .tsdf_map import TsdfMap
     m = TsdfMap()
+    fused = []
     t_int, t_ren, rels = [], [], []
     for i in range(0, len(seq), 5):
         f = seq.read(i)
@@ -63,11 +64,10 @@ def _map_stage(seq: OwnSequence, out: Path, quiet: bool) -> dict:
         t0 = time.perf_counter()
         m.integrate(d, K, f.world_T_cam)
         t_int.append(time.perf_counter() - t0)
-    for i in range(0, len(seq), 10):
-        f = seq.read(i)
-        d, K = depth_for_fusion(f, None, None, (256, 192))
+        fused.append((d, K, f.world_T_cam))
+    for d, K, T in fused[::2]:  # every 10th frame, rendered from the finished map
         t0 = time.perf_counter()
-        hint, _ = m.render(K, f.world_T_cam, (256, 192), min_confidence=0.025)
+        hint, _ = m.render(K, T, (256, 192), min_confidence=0.025)
         t_ren.append(time.perf_counter() - t0)
         both = (hint > 0) & (d > 0)
         rels.append(float((abs(hint[both] - d[both]) / d[both]).mean()))
@@ -102,7 +102,7 @@ def run_demo(out: Path, seed: int = 7, frames: int = 240, quiet: bool = False) -
               f"{m['abs_rel']:>8.4f} {m['abs_diff']:>8.4f} {m['a5']:>7.2f} {rep['replay_fps']:>9.1f}")
     print(f"\nfaults injected in the faulty replay: {DEMO_FAULTS}")
     print("camera counters:", json.dumps(rows[1][1]["stats"]))
-    ms = _map_stage(seq, out, quiet)
+    ms = _map_stage(seq, out)
     mm = ms["mesh"]
     print(f"\nMap (ground truth of every 5th frame fused at 256x192, location 'demo-room' in {out / 'maps'}):")
     print(f"{'fused':>6} {'blocks':>7} {'file MB':>8} {'integrate ms':>13} {'hint ms':>8} {'hint Abs Rel':>13} "

@@ -20,13 +20,13 @@ def plane(a=0.0, b=0.0, c=2.0):
 
 def test_perfect_prediction_costs_nothing():
     g = plane(0.3, -0.2)
-    T = torch.eye(4)[None]
+    total, parts = total_loss([torch.log(g)], g, K)
+    assert set(parts) == {"log_l1", "grad", "normals"}
+    assert total.item() < 1e-5 and all(v < 1e-5 for v in parts.values())
     src_T = torch.eye(4)[None, None].clone()
     src_T[0, 0, 0, 3] = 0.1
-    # the source's own ground truth of the same plane, seen from x = 0.1
-    total, parts = total_loss([torch.log(g)], g, K)
-    assert total.item() < 1e-5 and all(v < 1e-5 for v in parts.values())
-    assert multiview_loss(g, K, T, torch.zeros(1, 1, 1, H, W), src_T).item() == 0  # no source GT: nothing to compare
+    # a source without ground truth gives nothing to compare
+    assert multiview_loss(g, K, torch.eye(4)[None], torch.zeros(1, 1, 1, H, W), src_T).item() == 0
 
 
 def test_log_l1_scales_and_weights():

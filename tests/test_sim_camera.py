@@ -43,8 +43,10 @@ def test_repeated_and_disordered_timestamps(long_seq):
     assert (np.diff(ts) < 0).sum() > 0 and cam.stats["disordered"] > 0
     ids = [f.frame_id for f in out]
     assert sorted(ids) == list(range(120)) and ids != sorted(ids)
-    assert all("disordered" in f.meta["faults"] for f in out
-               if "faults" in f.meta and "disordered" in f.meta["faults"])
+    # each frame marked disordered arrives right after the frame captured after it
+    late = [k for k, f in enumerate(out) if "disordered" in f.meta.get("faults", [])]
+    assert len(late) == cam.stats["disordered"]
+    assert all(k > 0 and out[k - 1].frame_id == out[k].frame_id + 1 for k in late)
 
 
 def test_nan_poses_and_tracking_loss(long_seq):

@@ -177,13 +177,14 @@ def test_bad_input_is_refused():
     assert np.isfinite(d).all() and np.isfinite(c).all()
 
 
-def test_render_never_stalls_from_any_pose(tmp_path):
+def test_render_never_stalls_from_any_pose():
     """Regression: Open3D's ray cast could run for minutes when given blocks that straddle the
     camera plane. Render from poses inside and around the fused geometry in a child process
     with a time limit."""
+    from tests.conftest import REPO
     script = textwrap.dedent(f"""
         import sys, numpy as np
-        sys.path.insert(0, {str(tmp_path.parent)!r})
+        sys.path.insert(0, {str(REPO)!r})
         from tests.test_tsdf_map import room_depth, POSES, K, W, H
         from edge_app.tsdf_map import TsdfMap
         from edge_app.geometry import rotation_about
@@ -198,9 +199,7 @@ def test_render_never_stalls_from_any_pose(tmp_path):
             m.render(K, T, (W, H))
         print("ok")
     """)
-    from tests.conftest import REPO
-    r = subprocess.run([sys.executable, "-c", script.replace(repr(str(tmp_path.parent)), repr(str(REPO)))],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
 
 

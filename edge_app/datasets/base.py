@@ -14,6 +14,31 @@ class DatasetError(ValueError):
     """A dataset folder that cannot be read as the format it claims (names the path)."""
 
 
+def numeric_lines(path: Path) -> list[tuple[int, list[str]]]:
+    """(line number, whitespace/comma separated fields) of the non-comment, non-blank lines of
+    a text index file (TUM lists, Open3D .log)."""
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as e:
+        raise DatasetError(f"{path}: not a text file ({e})") from None
+    out = []
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if line:
+            out.append((n, line.replace(",", " ").split()))
+    return out
+
+
+def float_row(path: Path, n: int, fields: list[str], count: int, what: str) -> list[float]:
+    """`count` floats from one index-file line, or a DatasetError naming file, line and `what`."""
+    try:
+        if len(fields) != count:
+            raise ValueError(f"expected {count} numbers, got {len(fields)}")
+        return [float(x) for x in fields]
+    except ValueError as e:
+        raise DatasetError(f"{path}:{n}: bad {what} ({e})") from None
+
+
 class SequenceReader(ABC):
     """A recorded sequence on disk. Frames are decoded on `read(i)`, so large sequences cost
     no memory up front. Subclasses set `format_name` and implement `detect`, `__len__`,

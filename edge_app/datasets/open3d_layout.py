@@ -33,7 +33,7 @@ import numpy as np
 
 from ..depth_io import read_depth_png, read_rgb
 from ..frame import Frame, scale_K
-from .base import DatasetError, FixedRateSequence
+from .base import DatasetError, FixedRateSequence, float_row, numeric_lines
 
 FPS = 30.0  # no timestamps in the format: frames are stamped at the capture rate
 DEPTH_SCALE = 1000.0
@@ -53,10 +53,7 @@ def _image_dir(path: Path) -> Optional[Path]:
 
 def read_log(path: Path) -> dict[int, Optional[np.ndarray]]:
     """Open3D .log trajectory: {first header integer: 4x4 matrix, or None if non-finite}."""
-    try:
-        lines = [(n, ln.split()) for n, ln in enumerate(path.read_text().splitlines(), 1) if ln.strip()]
-    except UnicodeDecodeError as e:
-        raise DatasetError(f"{path}: not a text file ({e})") from None
+    lines = numeric_lines(path)
     out: dict[int, Optional[np.ndarray]] = {}
     k = 0
     while k < len(lines):
@@ -70,14 +67,7 @@ def read_log(path: Path) -> dict[int, Optional[np.ndarray]]:
             raise DatasetError(f"{path}:{n}: bad .log header ({e})") from None
         if k + 4 >= len(lines):
             raise DatasetError(f"{path}:{n}: truncated entry (header without 4 matrix rows)")
-        rows = []
-        for n2, fields in lines[k + 1:k + 5]:
-            try:
-                if len(fields) != 4:
-                    raise ValueError(f"expected 4 numbers, got {len(fields)}")
-                rows.append([float(x) for x in fields])
-            except ValueError as e:
-                raise DatasetError(f"{path}:{n2}: bad matrix row ({e})") from None
+        rows = [float_row(path, n2, fields, 4, "matrix row") for n2, fields in lines[k + 1:k + 5]]
         if idx in out:
             raise DatasetError(f"{path}:{n}: frame index {idx} appears twice")
         T = np.array(rows)

@@ -39,7 +39,7 @@ import numpy as np
 from ..depth_io import read_depth_png, read_rgb
 from ..frame import Frame, scale_K
 from ..geometry import quat_xyzw_to_R, slerp_T
-from .base import DatasetError, SequenceReader
+from .base import DatasetError, SequenceReader, float_row, numeric_lines
 
 DEPTH_SCALE = 5000.0
 TUM_SIZE_WH = (640, 480)
@@ -64,23 +64,9 @@ def tum_camera_for_name(name: str) -> str:
     return f"freiburg{m.group(1)}" if m else "default"
 
 
-def _numeric_lines(path: Path) -> list[tuple[int, list[str]]]:
-    """(line number, whitespace/comma separated fields) of the non-comment, non-blank lines."""
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError as e:
-        raise DatasetError(f"{path}: not a text file ({e})") from None
-    out = []
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.split("#", 1)[0].strip()
-        if line:
-            out.append((n, line.replace(",", " ").split()))
-    return out
-
-
 def read_intrinsics_file(path: Path) -> np.ndarray:
     """3x3 K from "fx fy cx cy [distortion...]" on one line or a 3x3 matrix (3 lines)."""
-    rows = _numeric_lines(path)
+    rows = numeric_lines(path)
     try:
         vals = [[float(x) for x in fields] for _, fields in rows]
     except ValueError as e:
@@ -101,7 +87,7 @@ def read_timestamp_list(path: Path) -> tuple[np.ndarray, list[str]]:
     if not path.is_file():
         raise DatasetError(f"{path}: missing")
     ts, names = [], []
-    for n, fields in _numeric_lines(path):
+    for n, fields in numeric_lines(path):
         try:
             if len(fields) < 2:
                 raise ValueError("expected 'timestamp filename'")
@@ -119,7 +105,7 @@ def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Sorted timestamps (N,) and rows (N, 7: tx ty tz qx qy qz qw) of a TUM trajectory file.
     Rows with non-finite values or a zero quaternion are dropped (they leave a gap)."""
     ts, rows = [], []
-    for n, fields in _numeric_lines(path):
+    for n, fields in numeric_lines(path):
         try:
             if len(fields) != 8:
                 raise ValueError(f"expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
@@ -254,14 +240,8 @@ class TumSequence(SequenceReader):
         """accelerometer.txt as N x 7 (t, ax, ay, az, NaN, NaN, NaN): TUM has no gyro."""
         p = self.path / "accelerometer.txt"
         if self._imu is None and p.is_file():
-            rows = []
-            for n, fields in _numeric_lines(p):
-                try:
-                    if len(fields) != 4:
-                        raise ValueError(f"expected 'timestamp ax ay az', got {len(fields)} values")
-                    rows.append([float(x) for x in fields])
-                except ValueError as e:
-                    raise DatasetError(f"{p}:{n}: bad accelerometer line ({e})") from None
+            rows = [float_row(p, n, fields, 4, "accelerometer line ('timestamp ax ay az')")
+                    for n, fields in numeric_lines(p)]
             imu = np.full((len(rows), 7), np.nan)
             if rows:
                 imu[:, :4] = np.array(rows)
