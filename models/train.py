@@ -108,6 +108,10 @@ def main(argv=None) -> int:
                          "bigger batches; from scratch on a small budget a higher one learns faster)")
     ap.add_argument("--warmup", type=int, default=300, help="linear learning-rate warm-up steps")
     ap.add_argument("--hint-from", type=int, default=12000, help="step at which the hint stage starts")
+    ap.add_argument("--hint-scenes", type=int, default=0,
+                    help="make hints for only this many synthetic training rooms, evenly spread (0 = all); "
+                         "the extra sequences and the validation rooms always get them. Hint generation "
+                         "costs ~15 s per room on 2 CPU cores; samples of rooms without hints get none")
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-samples", type=int, default=160)
     ap.add_argument("--log-every", type=int, default=25)
@@ -145,6 +149,7 @@ def main(argv=None) -> int:
         log(f"resumed {ck} at step {state['step']}")
 
     train_seqs = load_split(a.data, "train", cfg.image_wh, log)
+    n_synth = len(train_seqs)
     for p in a.extra:
         train_seqs.append(load_sequence(p, cfg.image_wh))
         log(f"extra: {p} ({len(train_seqs[-1])} frames)")
@@ -164,10 +169,16 @@ def main(argv=None) -> int:
         (its predictions are cached per sequence, so a chunk that runs out of time resumes)."""
         from .hints import hints_for_sequences
         hdir = a.out / f"hints_step{state['hints']}"
-        if not hints_for_sequences(net_at_hint_start(), train_seqs + val_seqs, hdir, dev, log=log, deadline=deadline):
+        if not hints_for_sequences(net_at_hint_start(), hinted_seqs(), hdir, dev, log=log, deadline=deadline):
             return False
         train.hint_mix = np.array([0.5, 0.25, 0.25])
         return True
+
+    def hinted_seqs() -> list:
+        synth = train_seqs[:n_synth]
+        if a.hint_scenes and a.hint_scenes < n_synth:
+            synth = [synth[int(i)] for i in np.linspace(0, n_synth - 1, a.hint_scenes).round()]
+        return synth + train_seqs[n_synth:] + val_seqs
 
     def net_at_hint_start():
         """The network that makes the hints: a copy saved when the stage starts, so hints made

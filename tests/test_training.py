@@ -122,3 +122,14 @@ def test_hint_generation_stops_at_the_deadline_and_resumes(synth_root, tmp_path)
     assert not list(tmp_path.glob("*.npz")) and not seqs[0].hints
     assert hints_for_sequences(net, seqs[:1], tmp_path, "cpu", log=lambda *a: None) is True
     assert [p.name for p in tmp_path.glob("*.npz")] == ["scene_01000.npz"] and seqs[0].hints
+
+
+def test_hint_scenes_limits_hint_generation_to_a_spread_subset(synth_root, tmp_path):
+    """`--hint-scenes 1` makes hints for one synthetic training room (plus validation rooms);
+    the other room's samples then train without hints."""
+    from models.train import main
+    out = tmp_path / "run"
+    assert main(["--data", str(synth_root), "--out", str(out), "--batch", "2", "--hint-from", "1",
+                 "--val-every", "100", "--log-every", "1", "--threads", "2", "--steps", "2",
+                 "--hint-scenes", "1"]) == 0
+    assert sorted(p.stem for p in (out / "hints_step1").glob("*.npz")) == ["scene_01000", "scene_09000"]
