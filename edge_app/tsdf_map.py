@@ -94,6 +94,8 @@ class TsdfMap:
         self._local_m = (local + np.float32(config.sample_offset_vox)) * np.float32(config.voxel_size_m)
         self.frames_integrated = 0
         self._fragment_capacity = 0  # what Open3D's ray-cast fragment buffer is known to hold
+        self._keys_cache: Optional[tuple[np.ndarray, np.ndarray]] = None  # reset when blocks are added
+        self._rays_cache: dict = {}   # (K, size) -> camera-frame pixel rays with z = 1
 
     # ------------------------------------------------------------------ state
     @property
@@ -108,11 +110,14 @@ class TsdfMap:
         return tsdf, weight
 
     def block_keys_and_indices(self) -> tuple[np.ndarray, np.ndarray]:
-        """Active block keys (N,3 int32, block units) and their buffer indices (N, int64)."""
-        hm = self.vbg.hashmap()
-        buf = hm.active_buf_indices().numpy().astype(np.int64)
-        keys = hm.key_tensor().numpy()[buf].astype(np.int32)
-        return keys, buf
+        """Active block keys (N,3 int32, block units) and their buffer indices (N, int64).
+        Cached until a block is added (every render needs them for culling)."""
+        if self._keys_cache is None:
+            hm = self.vbg.hashmap()
+            buf = hm.active_buf_indices().numpy().astype(np.int64)
+            keys = hm.key_tensor().numpy()[buf].astype(np.int32)
+            self._keys_cache = (keys, buf)
+        return self._keys_cache
 
     def to_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keys N,3 int32, tsdf N,res³ float32, weight N,res³ float32), sorted by key."""
@@ -146,6 +151,7 @@ class TsdfMap:
         new_buf, new_mask = hm.activate(kt)
         new_buf = new_buf.numpy().astype(np.int64)[new_mask.numpy().astype(bool)]
         if len(new_buf):
+            self._keys_cache = None
             tsdf, weight = self._views()
             tsdf[new_buf] = 0
             weight[new_buf] = 0
@@ -298,12 +304,10 @@ class TsdfMap:
         # confidence: the weight of the voxel nearest to each back-projected hit (a hash lookup
         # per hit is 3 ms cheaper here than Open3D's trilinear index/ratio outputs)
         conf = np.zeros((h, w), np.float32)
-        v, u = np.nonzero(hit)
-        z = depth[v, u].astype(np.float64)
-        pts_cam = np.stack([(u - K_33[0, 2]) * z / K_33[0, 0], (v - K_33[1, 2]) * z / K_33[1, 1], z], 1)
-        world_T = np.asarray(world_T_cam, dtype=np.float64)
-        conf[v, u] = self.sample_weight(_rotate(pts_cam.astype(np.float32), world_T[:3, :3].astype(np.float32))
-                                        + world_T[:3, 3].astype(np.float32))
+        rays = self._rays(K_33, size_wh)[hit.reshape(-1)]
+        pts_world = cv2.transform((rays * depth[hit][:, None])[:, None, :],
+                                  np.asarray(world_T_cam, np.float64)[:3]).reshape(-1, 3)
+        conf[hit] = self.sample_weight(pts_world)
         drop = conf < min_confidence if min_confidence > 0 else np.zeros_like(hit)
         if silhouette_band_px > 0:
             k = np.ones((2 * silhouette_band_px + 1,) * 2, np.uint8)
@@ -313,6 +317,19 @@ class TsdfMap:
         depth[drop] = 0
         conf[drop] = 0
         return depth, conf
+
+    def _rays(self, K_33: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
+        """Camera-frame ray (x/z, y/z, 1) of every pixel centre, (h·w, 3) float32, cached per
+        K and size (the pipeline renders with one K)."""
+        key = (np.asarray(K_33, np.float64).tobytes(), tuple(size_wh))
+        if key not in self._rays_cache:
+            w, h = size_wh
+            u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+            r = np.stack([(u - K_33[0, 2]) / K_33[0, 0], (v - K_33[1, 2]) / K_33[1, 1], np.ones_like(u)], -1)
+            if len(self._rays_cache) > 8:
+                self._rays_cache.clear()
+            self._rays_cache[key] = r.reshape(-1, 3).astype(np.float32)
+        return self._rays_cache[key]
 
     def _frustum_blocks(self, K_33: np.ndarray, cam_T_world: np.ndarray, size_wh: tuple[int, int],
                         depth_max_m: float) -> tuple[np.ndarray, int]:
@@ -366,11 +383,12 @@ class TsdfMap:
         res = cfg.block_resolution
         if len(pts_world_n3) == 0:
             return np.zeros(0, np.float32)
-        vox = np.rint(np.asarray(pts_world_n3) / cfg.voxel_size_m - cfg.sample_offset_vox).astype(np.int64)
-        keys = np.floor_divide(vox, res)
-        local = vox - keys * res
+        vox = np.rint(np.asarray(pts_world_n3, np.float32) * np.float32(1 / cfg.voxel_size_m)
+                      - np.float32(cfg.sample_offset_vox)).astype(np.int32)
+        keys = np.floor_divide(vox, np.int32(res))
+        local = vox - keys * np.int32(res)
         hm = self.vbg.hashmap()
-        buf, found = hm.find(o3c.Tensor(keys.astype(np.int32)))
+        buf, found = hm.find(o3c.Tensor(keys))
         buf = buf.numpy().astype(np.int64)
         found = found.numpy().astype(bool)
         flat = local[:, 0] + local[:, 1] * res + local[:, 2] * res * res
