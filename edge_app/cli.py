@@ -130,7 +130,7 @@ def cmd_run(args) -> int:
         summary = run_session(source, model, args.mode, args.location, args.out, MapStore(args.maps),
                               ground_truth=None if args.no_metrics else gt,
                               progress=None if args.quiet else _progress, hint_band_px=args.hint_band,
-                              on_keyframe=None if sender is None else
+                              relocalise=not args.same_world, on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
         if sender is not None:
@@ -143,8 +143,16 @@ def cmd_run(args) -> int:
     if "metrics" in summary:
         from .evaluate import format_depth_table
         print(format_depth_table(summary["metrics"], title="depth against the source's ground truth"))
-    print(f"map saved as location {args.location!r} (generation {summary['map']['generation']}, "
-          f"{summary['map']['size_bytes'] / 1e6:.2f} MB); mesh {summary['mesh']}; outputs in {args.out}")
+    if "relocalisation" in summary:
+        r = summary["relocalisation"]
+        print(f"relocalisation: {'accepted at keyframe %s after %.1f s' % (r['keyframes_to_accept'], r['wall_s_to_accept']) if r['accepted'] else 'not accepted (' + r['last_reason'] + ')'}"
+              f"; {r['attempts']} attempts, {r['compute_s']:.1f} s of registration")
+    if summary["map"]:
+        print(f"map saved as location {args.location!r} (generation {summary['map']['generation']}, "
+              f"{summary['map']['size_bytes'] / 1e6:.2f} MB); mesh {summary['mesh']}; outputs in {args.out}")
+    else:
+        print(f"the stored map of {args.location!r} was not changed; mesh (this session's own map, its frame) "
+              f"{summary['mesh']}; outputs in {args.out}")
     return 0
 
 
@@ -183,6 +191,19 @@ def cmd_eval_model(args) -> int:
                              frames=args.frames, out_dir=args.keep)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"))
     _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "results": results})
+    return 0
+
+
+def cmd_eval_revisit(args) -> int:
+    from .datasets import open_sequence
+    from .depth_model import DepthModel
+    from .eval_revisit import evaluate_revisits, format_revisits
+    seq = open_sequence(args.dataset)
+    model = DepthModel(args.model, args.precision, threads=args.threads)
+    res = evaluate_revisits(seq, model, split=args.split, trials=args.trials, seed=args.seed,
+                            log=(lambda *a: None) if args.quiet else print, out_dir=args.keep)
+    print(format_revisits(res))
+    _write_json(args.json, res)
     return 0
 
 
@@ -382,6 +403,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
     p.add_argument("--json", default=None)
 
+    p = add(ev, "revisit", cmd_eval_revisit, "first visit on frames before --split builds a map; the rest is "
+            "revisited with aligned poses and with randomly moved poses (relocalising first); Abs Rel, "
+            "acceptance, alignment error and time per trial")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--split", type=int, default=100, help="first frame of the revisit")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0, help="seed of the random session transforms")
+    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
+    p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+    p.add_argument("--keep", default=None, help="keep every run's outputs under this folder")
+    p.add_argument("--json", default=None)
+
     p = add(sub, "run", cmd_run, "run a capture session through the pipeline: depth per keyframe, map, mesh, "
             "timings (and metrics where the source has ground truth)")
     p.add_argument("--source", required=True, help="replay:PATH | sim:SEED | oak")
@@ -396,6 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", default="", help="simulated-camera faults, e.g. drop=0.05,nan_pose=0.02")
     p.add_argument("--seed", type=int, default=0, help="fault seed")
     p.add_argument("--hint-band", type=int, default=0, help="withhold hints within N px of depth edges")
+    p.add_argument("--same-world", action="store_true",
+                   help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
+                        "sequence that built it): skip relocalisation, hints from the first keyframe")
     p.add_argument("--no-metrics", action="store_true", help="do not score against ground truth")
     p.add_argument("--serial", default=None, help="send MAVLink OBSTACLE_DISTANCE to this pyserial port or URL "
                    "(e.g. /dev/ttyUSB0, loop://)")

@@ -3,7 +3,7 @@
 Renders (or reuses) a room and two camera paths through it, replays the first path without hints
 and in incremental mode (saving the room's map as location `demo-room`), then replays the second
 path without hints and in revisit mode (hints from the stored map from the first keyframe, fused
-back into it), and prints metrics and timings per mode, with the mesh and its accuracy against
+back into it; the simulator's two paths share one world frame, so no relocalisation is run), and prints metrics and timings per mode, with the mesh and its accuracy against
 the room's reference mesh. The depth comes from the shipped int8 model through onnxruntime.
 """
 from __future__ import annotations
@@ -57,7 +57,7 @@ def run_demo(out: Path, seed: int = 7, frames: int = 240, quiet: bool = False, m
     for path, mode, seq, loc in runs:
         name = f"{path.replace(' ', '')}_{mode}"
         s = run_session(SimulatedCamera(seq), model, mode, loc, out / name, store, ground_truth=seq,
-                        progress=progress, log=(lambda *a: None) if quiet else print)
+                        progress=progress, log=(lambda *a: None) if quiet else print, relocalise=False)
         mm = mesh_metrics(out / name / "mesh.ply", seq.path / "mesh.ply", n_points=50_000)
         rows.append({"path": path, "mode": mode, "out": str(out / name), **s, "mesh_metrics": mm})
     head = (f"{'path':7s} {'mode':12s} {'keyframes':>9s} {'Abs Rel':>8s} {'Abs Diff':>9s} {'Sq Rel':>7s} "

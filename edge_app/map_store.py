@@ -227,8 +227,9 @@ class MapStore:
         """Save `tsdf_map` (TsdfMap or MapArrays) as the location's new generation with the
         crash-safe protocol. `meta` may give session_id, frames (fused this session; default
         the map's frames_integrated), model_id, world_frame_id, and other JSON-able keys
-        (kept in the header's "extra"). Created time, world frame and session records are
-        carried over from the previous generation; the generation number increments.
+        (kept in the header's "extra"). Created time, world frame, session records and the
+        previous "extra" (merged with the new keys) are carried over from the previous
+        generation; the generation number increments.
         Returns {name, file, generation, size_bytes, blocks, sessions, updated_utc}."""
         meta = dict(meta or {})
         folder = self.folder(name)
@@ -302,7 +303,13 @@ class MapStore:
             "model_id": model_id,
             "generation": int((old or {}).get("generation", 0)) + 1,
         }
-        out.update(meta)  # anything else ends up in the header's "extra"
+        # anything else ends up in the header's "extra": carried over from the previous
+        # generation, updated by this save (dict values merged one level, so records keyed
+        # by session, e.g. alignments, accumulate across sessions)
+        extra = dict((old or {}).get("extra") or {})
+        for k, v in meta.items():
+            extra[k] = {**extra[k], **v} if isinstance(v, dict) and isinstance(extra.get(k), dict) else v
+        out.update(extra)
         return out
 
     # ------------------------------------------------------------------ other operations

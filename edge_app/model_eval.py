@@ -3,7 +3,8 @@
 Each mode is a full `run_session` (the same code and metrics as `edge-app run`) into a scratch
 folder: DVMVS keyframes, past-only sources except offline's second pass, every predicted keyframe
 scored at the ground truth's resolution. `revisit` uses the map that the `incremental` run of the
-same call stored (a second visit along the same path), so it must come after it.
+same call stored (a second visit along the same path, in the same world frame: no
+relocalisation), so it must come after it.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, ou
         res = []
         for mode in modes:
             s = run_session(SimulatedCamera(seq, stop=frames), model, mode, "eval", root / mode, store,
-                            ground_truth=seq, progress=progress, log=lambda *a: None)
+                            ground_truth=seq, progress=progress, log=lambda *a: None, relocalise=False)
             res.append({"mode": mode, "mean": s["metrics"], "keyframes": s["predicted"],
                         "per_keyframe_ms": s["per_keyframe_ms"]["median"], "stages_ms": s["stages_ms"],
                         "hint_coverage": s.get("hint_coverage_mean", 0.0)})

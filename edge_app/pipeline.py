@@ -3,8 +3,14 @@
 source -> `KeyframeBuffer` -> `TsdfMap.render` (hint) -> `DepthModel` -> `TsdfMap.integrate`.
 This is the only module that knows all of them. Modes (DESIGN.md §3):
 - `incremental`: the hint is rendered from the TSDF built so far in this run;
-- `revisit`: the hint comes from a stored map from the first keyframe (same world frame); new
-  predictions are fused into it with conflict decay, so where the scene changed they win;
+- `revisit`: the hint comes from a stored map; new predictions are fused into it with conflict
+  decay, so where the scene changed they win. With an `aligner` (a `RevisitAligner` on the
+  stored map: a new capture session has its own world frame) keyframes are first predicted
+  without hints and kept aside while the aligner looks for `map_T_session`; once it accepts,
+  the kept keyframes are fused into the stored map through it and hints start. Nothing is
+  fused into the stored map before that; if the aligner gives up, the session's keyframes go
+  into a fresh map of their own (`relocalisation_failed`). Without an aligner the session is
+  taken to be in the map's world frame already and hints start at the first keyframe;
 - `offline`: two passes (`run_offline`): pass 1 without hints builds a TSDF, pass 2 predicts
   every keyframe again with that TSDF as the hint and sources from past and future keyframes,
   reusing pass 1's prepared images and encoder features;
@@ -30,7 +36,7 @@ MODES = ("incremental", "revisit", "offline", "no-hint")
 HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIGN.md §3); revisit and
                                 # offline hint from a whole earlier pass, like the training's full-TSDF hints
 REVISIT_CONFLICT_DECAY = 0.5    # revisit: stored weight x this where a new observation disagrees
-STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "save")
+STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "relocalise", "save")
 
 
 @dataclass
@@ -82,11 +88,12 @@ class _KF:
 
 
 class DepthPipeline:
-    """Feed frames in order with `process`; returns a `Keyframe` for each predicted keyframe.
-    `tsdf` is the map to render hints from and fuse into (a stored map in revisit mode)."""
+    """Feed frames in order with `process`; returns a `Keyframe` for each predicted keyframe
+    (poses in the session's world frame). `tsdf` is the map to render hints from and fuse into
+    (a stored map in revisit mode, in its own world frame; `aligner`: see the module docstring)."""
 
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
-                 keep_keyframes: bool = False, hint_band_px: int = 0):
+                 keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -100,6 +107,14 @@ class DepthPipeline:
         self.kept: list[_KF] = []
         self.hint_band_px = hint_band_px
         self.decay = REVISIT_CONFLICT_DECAY if mode == "revisit" else 1.0
+        if aligner is not None and mode != "revisit":
+            raise ValueError("an aligner is only used in revisit mode")
+        self.aligner = aligner
+        # map_T_session (4x4, metres): None while the aligner has not accepted one
+        self.map_T_session: Optional[np.ndarray] = None if aligner is not None else np.eye(4)
+        self.pending: list[Keyframe] = []   # predicted before the alignment, not fused yet
+        self.relocalisation_failed = False
+        self.aligned_at_keyframe: Optional[int] = None   # predicted keyframes before acceptance
 
     def process(self, frame: Frame) -> Optional[Keyframe]:
         st = self.stats
@@ -141,8 +156,9 @@ class DepthPipeline:
             st.no_sources += 1
             return None
         kf = self._predict(frame.frame_id, prep, feats, T, [pool[i][1] for i in src], [pool[i][0] for i in src],
-                           hint=self.mode != "no-hint",
-                           min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" else 0.0, t=t)
+                           hint=self.mode != "no-hint" and self.map_T_session is not None,
+                           min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed
+                           else 0.0, t=t)
         self._fuse(kf, t)
         st.predicted += 1
         for k, v in t.items():
@@ -160,7 +176,8 @@ class DepthPipeline:
         if hint:
             t0 = time.perf_counter()
             src_map = hint_map if hint_map is not None else self.tsdf
-            hint_d, hint_c = src_map.render(K_out, T, (w, h), min_confidence=min_conf,
+            T_map = T if hint_map is not None else self.map_T_session @ T
+            hint_d, hint_c = src_map.render(K_out, T_map, (w, h), min_confidence=min_conf,
                                             silhouette_band_px=self.hint_band_px)
             t["hint_render"] = (time.perf_counter() - t0) * 1000
         t0 = time.perf_counter()
@@ -170,8 +187,44 @@ class DepthPipeline:
         return Keyframe(frame_id, depth, K_out, T, cov, t)
 
     def _fuse(self, kf: Keyframe, t: dict) -> None:
+        if self.map_T_session is None:
+            self._align(kf, t)
+            return
         t0 = time.perf_counter()
-        self.tsdf.integrate(kf.depth_hw, kf.K_33, kf.world_T_cam, conflict_decay=self.decay)
+        self.tsdf.integrate(kf.depth_hw, kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
+        t["fusion"] = (time.perf_counter() - t0) * 1000
+
+    def finish(self) -> None:
+        """End of the session: keyframes still waiting for an alignment go into a map of
+        their own (the stored map stays as it was)."""
+        if self.map_T_session is None:
+            self._settle(accepted=False)
+
+    def _settle(self, accepted: bool) -> None:
+        if accepted:
+            self.map_T_session = np.asarray(self.aligner.accepted.map_T_session, np.float64)
+            self.aligned_at_keyframe = len(self.pending)
+        else:
+            self.relocalisation_failed = True
+            self.tsdf = TsdfMap(self.tsdf.config)
+            self.map_T_session = np.eye(4)      # from now on "the map" is the session's own
+            self.decay = 1.0
+        for k in self.pending:
+            self.tsdf.integrate(k.depth_hw, k.K_33, self.map_T_session @ k.world_T_cam, conflict_decay=self.decay)
+        self.pending.clear()
+
+    def _align(self, kf: Keyframe, t: dict) -> None:
+        """Before an accepted alignment: keep the keyframe aside and give it to the aligner;
+        on acceptance fuse the kept keyframes into the stored map through the alignment, on
+        giving up into a fresh map in the session's frame."""
+        t0 = time.perf_counter()
+        self.pending.append(kf)
+        self.aligner.add_keyframe(kf.depth_hw, kf.K_33, kf.world_T_cam)
+        t["relocalise"] = (time.perf_counter() - t0) * 1000
+        if self.aligner.accepted is None and not self.aligner.gave_up:
+            return
+        t0 = time.perf_counter()
+        self._settle(accepted=self.aligner.accepted is not None)
         t["fusion"] = (time.perf_counter() - t0) * 1000
 
 

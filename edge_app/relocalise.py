@@ -582,10 +582,9 @@ def alignment_record(result: Alignment, session_id: str) -> dict:
 
 
 def merged_alignment_meta(header: Optional[dict], record: dict) -> dict:
-    """The `meta` entry for MapStore.save that keeps the alignment records of earlier
-    sessions: {ALIGNMENT_META_KEY: {session_id: record, ...}}. MapStore does not carry a
-    header's "extra" over to the next generation, so the records read from the loaded
-    header (`MapStore.load(...)[1]`) must be passed again on every save."""
+    """The `meta` entry for MapStore.save with this session's record added to those of earlier
+    sessions in `header` (as read by `MapStore.load(...)[1]`): {ALIGNMENT_META_KEY:
+    {session_id: record, ...}}. (MapStore also merges it into the stored records itself.)"""
     old = dict(((header or {}).get("extra") or {}).get(ALIGNMENT_META_KEY) or {})
     old[str(record["session_id"])] = record
     return {ALIGNMENT_META_KEY: old}

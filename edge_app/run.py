@@ -81,10 +81,14 @@ def timing_table(summary: dict) -> str:
 
 def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, store: MapStore,
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
-                hint_band_px: int = 0, on_keyframe=None) -> dict:
+                hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
+    Revisit with `relocalise` (the default): the session is aligned to the stored map first
+    (`edge_app.relocalise`); the map is saved only once an alignment was accepted, with the
+    alignment recorded in its header; without, the session is taken to share the map's world
+    frame (e.g. a replay of the sequence that built it).
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" when scored)."""
@@ -99,7 +103,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     rss: list[tuple[int, float, int]] = []      # (frames seen, RSS MB, map blocks), every 100 frames
 
     def save(tsdf: TsdfMap) -> dict:
-        if location is None:
+        if location is None or not _may_save(pipe):
             return {}
         t0 = time.perf_counter()
         info = store.save(location, tsdf, meta)
@@ -130,13 +134,20 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 on_keyframe(kf)
         extra = {"pass1": p1.stats.summary()}
     else:
-        tsdf = None
+        tsdf = aligner = None
         if mode == "revisit":
             if location is None or not store.exists(location):
                 raise ValueError(f"location {location!r} has no stored map in {store.root}: revisit needs one "
                                  "(build it with --mode incremental first)")
             tsdf, _ = store.load(location)
-        pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px)
+            if relocalise:
+                from .relocalise import Relocaliser, RevisitAligner
+                t0 = time.perf_counter()
+                aligner = RevisitAligner(Relocaliser(tsdf))
+                log(f"revisit: relocalising against {location!r} ({tsdf.num_blocks} blocks; "
+                    f"map features in {time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
+        pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner)
+        reloc_wall_s = None
         t_save = time.perf_counter()
         extra = {}
         try:
@@ -144,6 +155,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 if n % 100 == 0:
                     rss.append((n, round(rss_mb(), 1), pipe.tsdf.num_blocks))
                 kf = pipe.process(f)
+                if aligner is not None and reloc_wall_s is None and pipe.map_T_session is not None:
+                    reloc_wall_s = time.perf_counter() - t_start
+                    log(_reloc_line(pipe, reloc_wall_s))
                 if kf is None:
                     continue
                 outputs.add(kf)
@@ -159,6 +173,16 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             # stopping a live session is normal: keep what was fused (saved below)
             log(f"interrupted after {pipe.stats.frames} frames: saving the map and outputs")
             extra["interrupted"] = True
+        pipe.finish()
+        if aligner is not None:
+            extra["relocalisation"] = _reloc_summary(pipe, aligner, reloc_wall_s)
+            if pipe.relocalisation_failed:
+                log(f"revisit: no alignment to {location!r} was accepted "
+                    f"({len(aligner.attempts)} attempts; last: {aligner.attempts[-1].reason if aligner.attempts else 'none'}); "
+                    "the stored map is left as it was, the session's own map is in the outputs")
+            else:
+                from .relocalise import ALIGNMENT_META_KEY, alignment_record
+                meta[ALIGNMENT_META_KEY] = {store.session_id: alignment_record(aligner.accepted, store.session_id)}
     outputs.close()
     tsdf = pipe.tsdf
     if tsdf.num_blocks == 0:
@@ -183,6 +207,30 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
         summary["metrics"] = res["mean"]
     _write_json(out / "timings.json", {k: v for k, v in summary.items() if k != "metrics"})
     return summary
+
+
+def _may_save(pipe: DepthPipeline) -> bool:
+    """A revisit's map is saved only once the session is aligned to it."""
+    return pipe.aligner is None or (pipe.map_T_session is not None and not pipe.relocalisation_failed)
+
+
+def _reloc_line(pipe: DepthPipeline, wall_s: float) -> str:
+    if pipe.relocalisation_failed:
+        return f"revisit: gave up relocalising after {pipe.aligner.keyframes_seen} keyframes ({wall_s:.1f} s)"
+    a = pipe.aligner.accepted
+    return (f"revisit: aligned to the stored map at keyframe {pipe.aligned_at_keyframe} after {wall_s:.1f} s "
+            f"(fitness {a.fitness:.2f}, rmse {a.rmse_m * 100:.2f} cm, agree {a.visible_agree:.2f}); hints from now on")
+
+
+def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:
+    """What timings.json records of a revisit's relocalisation."""
+    acc = aligner.accepted
+    return {"accepted": acc is not None, "keyframes_to_accept": pipe.aligned_at_keyframe,
+            "wall_s_to_accept": None if acc is None else round(wall_s, 2),
+            "compute_s": round(aligner.time_s, 2), "attempts": len(aligner.attempts),
+            "map_T_session": None if acc is None else np.asarray(acc.map_T_session).tolist(),
+            "last_reason": aligner.attempts[-1].reason if aligner.attempts else "no attempt (too few keyframes)",
+            "gave_up": bool(aligner.gave_up)}
 
 
 def default_sim_dir(seed: int) -> Path:

@@ -74,10 +74,31 @@ def test_revisit_hints_from_the_first_keyframe_and_saves_back(room, model, tmp_p
     fresh = DepthPipeline(model, "incremental")
     first_inc = next(k for k in (fresh.process(f) for f in frames[20:]) if k is not None)
     assert first_inc.hint_coverage == 0.0
-    s = run_session(frames[20:], model, "revisit", "room", tmp_path / "b", store)
-    assert s["map"]["generation"] == gen1 + 1
+    s = run_session(frames[20:], model, "revisit", "room", tmp_path / "b", store, relocalise=False)
+    assert s["map"]["generation"] == gen1 + 1 and "relocalisation" not in s
     with pytest.raises(ValueError, match="no stored map"):
         run_session(frames, model, "revisit", "elsewhere", tmp_path / "c", store)
+
+
+def test_revisit_of_another_room_is_refused_and_leaves_the_stored_map(room, model, tmp_path):
+    """Relocalising (the default for revisit) a different room against the stored map: no
+    alignment is accepted, nothing is fused into or saved over the stored map, no hint is
+    used, and the session's own outputs and mesh are still written."""
+    from sim.scene import generate_scene
+    other_dir = tmp_path / "other"
+    generate_scene(other_dir, seed=31338, frames=40, size_wh=(256, 192), fps=10, progress=False)
+    store = MapStore(tmp_path / "maps")
+    run_session(_frames(room), model, "incremental", "room", tmp_path / "a", store)
+    before = store.info("room")
+    s = run_session(_frames(OwnSequence(other_dir)), model, "revisit", "room", tmp_path / "b", store)
+    r = s["relocalisation"]
+    assert not r["accepted"] and r["map_T_session"] is None and r["last_reason"]
+    assert s["map"] == {} and s["hint_coverage_mean"] == 0.0
+    after = store.info("room")
+    assert after["generation"] == before["generation"] and after["updated_utc"] == before["updated_utc"]
+    assert s["predicted"] >= 3 and len(list((tmp_path / "b" / "depth").glob("*.png"))) == s["predicted"]
+    assert (tmp_path / "b" / "mesh.ply").stat().st_size > 1000
+    assert json.loads((tmp_path / "b" / "timings.json").read_text())["relocalisation"]["accepted"] is False
 
 
 def test_offline_differs_from_incremental(room, model, tmp_path):
