@@ -120,6 +120,7 @@ def cmd_run(args) -> int:
     from .map_store import MapStore, validate_name
     from .run import open_source, run_session, timing_table
     validate_name(args.location)
+    marker = _marker_config(args)
     model = DepthModel(args.model, args.precision, threads=args.threads)
     source, gt = open_source(args.source, faults=args.faults, seed=args.seed, frames=args.frames)
     sender = None
@@ -130,7 +131,8 @@ def cmd_run(args) -> int:
         summary = run_session(source, model, args.mode, args.location, args.out, MapStore(args.maps),
                               ground_truth=None if args.no_metrics else gt,
                               progress=None if args.quiet else _progress, hint_band_px=args.hint_band,
-                              relocalise=not args.same_world, on_keyframe=None if sender is None else
+                              relocalise=not args.same_world, marker=marker,
+                              on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
         if sender is not None:
@@ -154,6 +156,15 @@ def cmd_run(args) -> int:
         print(f"the stored map of {args.location!r} was not changed; mesh (this session's own map, its frame) "
               f"{summary['mesh']}; outputs in {args.out}")
     return 0
+
+
+def _marker_config(args):
+    if args.marker_size is None:
+        return None
+    from .marker import MarkerConfig, MarkerDetector
+    cfg = MarkerConfig(size_m=args.marker_size, dictionary=args.marker_dict, marker_id=args.marker_id)
+    MarkerDetector(cfg)             # a bad dictionary or size is refused before the session starts
+    return cfg
 
 
 def cmd_devices(args) -> int:
@@ -433,6 +444,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--same-world", action="store_true",
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")
+    p.add_argument("--marker-size", type=float, default=None,
+                   help="look for an ArUco marker of this side (m) fixed at the site: recorded in the map on a "
+                        "first visit, aligns a revisit as soon as it is seen")
+    p.add_argument("--marker-dict", default="DICT_4X4_50", help="ArUco dictionary of the marker")
+    p.add_argument("--marker-id", type=int, default=None, help="only this marker id (default: any)")
     p.add_argument("--no-metrics", action="store_true", help="do not score against ground truth")
     p.add_argument("--serial", default=None, help="send MAVLink OBSTACLE_DISTANCE to this pyserial port or URL "
                    "(e.g. /dev/ttyUSB0, loop://)")

@@ -36,7 +36,7 @@ MODES = ("incremental", "revisit", "offline", "no-hint")
 HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIGN.md §3); revisit and
                                 # offline hint from a whole earlier pass, like the training's full-TSDF hints
 REVISIT_CONFLICT_DECAY = 0.5    # revisit: stored weight x this where a new observation disagrees
-STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "relocalise", "save")
+STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "relocalise", "marker", "save")
 
 
 @dataclass
@@ -93,7 +93,8 @@ class DepthPipeline:
     (a stored map in revisit mode, in its own world frame; `aligner`: see the module docstring)."""
 
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
-                 keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None):
+                 keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
+                 stored_markers: Optional[dict] = None):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -111,10 +112,17 @@ class DepthPipeline:
             raise ValueError("an aligner is only used in revisit mode")
         self.aligner = aligner
         # map_T_session (4x4, metres): None while the aligner has not accepted one
-        self.map_T_session: Optional[np.ndarray] = None if aligner is not None else np.eye(4)
+        self.map_T_session: Optional[np.ndarray] = (None if aligner is not None or (mode == "revisit" and stored_markers)
+                                                     else np.eye(4))
         self.pending: list[Keyframe] = []   # predicted before the alignment, not fused yet
         self.relocalisation_failed = False
         self.aligned_at_keyframe: Optional[int] = None   # predicted keyframes before acceptance
+        # optional marker anchor (`edge_app.marker`): observed in every posed frame (per-frame
+        # cost, stage "marker"); in revisit a marker of the stored map aligns the session
+        self.marker = marker
+        self.stored_markers = stored_markers or {}
+        self.aligned_by: Optional[str] = None              # "marker" or "geometry"
+        self.marker_alignment: Optional[dict] = None
 
     def process(self, frame: Frame) -> Optional[Keyframe]:
         st = self.stats
@@ -128,8 +136,10 @@ class DepthPipeline:
                 self.recent.clear()
             return None
         t: dict = {}
-        t0 = time.perf_counter()
         T = np.asarray(frame.world_T_cam, np.float64)
+        if self.marker is not None and self.marker.wants_more:
+            self._observe_marker(frame, T)
+        t0 = time.perf_counter()
         self.buffer.tracking()
         is_kf = self.buffer.is_keyframe(T)
         need_padding = len(self.buffer) < self.model.sources
@@ -194,16 +204,29 @@ class DepthPipeline:
         self.tsdf.integrate(kf.depth_hw, kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
         t["fusion"] = (time.perf_counter() - t0) * 1000
 
+    def _observe_marker(self, frame: Frame, T: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        self.marker.observe(frame.rgb_hw3, frame.K_33, T)
+        if self.map_T_session is None and self.stored_markers:
+            a = self.marker.alignment_to(self.stored_markers)
+            if a is not None:
+                self.marker_alignment = a
+                self._settle(accepted=True, map_T_session=a["map_T_session"], by="marker")
+        self.stats.add_time("marker", (time.perf_counter() - t0) * 1000)
+
     def finish(self) -> None:
         """End of the session: keyframes still waiting for an alignment go into a map of
         their own (the stored map stays as it was)."""
         if self.map_T_session is None:
             self._settle(accepted=False)
 
-    def _settle(self, accepted: bool) -> None:
+    def _settle(self, accepted: bool, map_T_session=None, by: str = "geometry") -> None:
         if accepted:
-            self.map_T_session = np.asarray(self.aligner.accepted.map_T_session, np.float64)
+            if map_T_session is None:
+                map_T_session = self.aligner.accepted.map_T_session
+            self.map_T_session = np.asarray(map_T_session, np.float64)
             self.aligned_at_keyframe = len(self.pending)
+            self.aligned_by = by
         else:
             self.relocalisation_failed = True
             self.tsdf = TsdfMap(self.tsdf.config)
@@ -219,6 +242,8 @@ class DepthPipeline:
         giving up into a fresh map in the session's frame."""
         t0 = time.perf_counter()
         self.pending.append(kf)
+        if self.aligner is None:        # marker only: wait for the marker
+            return
         self.aligner.add_keyframe(kf.depth_hw, kf.K_33, kf.world_T_cam)
         t["relocalise"] = (time.perf_counter() - t0) * 1000
         if self.aligner.accepted is None and not self.aligner.gave_up:

@@ -17,6 +17,7 @@ import numpy as np
 
 from .depth_io import write_depth_png
 from .depth_model import DepthModel
+from .map_file import utc_now
 from .map_store import MapStore
 from .pipeline import MODES, STAGES, DepthPipeline, run_offline
 from .tsdf_map import TsdfMap
@@ -81,7 +82,7 @@ def timing_table(summary: dict) -> str:
 
 def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, store: MapStore,
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
-                hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True) -> dict:
+                hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
@@ -89,6 +90,10 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     (`edge_app.relocalise`); the map is saved only once an alignment was accepted, with the
     alignment recorded in its header; without, the session is taken to share the map's world
     frame (e.g. a replay of the sequence that built it).
+    `marker` (an `edge_app.marker.MarkerConfig`): look for that ArUco marker in every frame
+    (streaming modes); a consensus pose is recorded in the map header on save, and a revisit
+    whose stored map has one is aligned by it as soon as the session sees it (geometry is
+    still tried meanwhile).
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" when scored)."""
@@ -134,19 +139,26 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 on_keyframe(kf)
         extra = {"pass1": p1.stats.summary()}
     else:
-        tsdf = aligner = None
+        tsdf = aligner = anchor = None
+        stored_markers: dict = {}
+        if marker is not None:
+            from .marker import MarkerAnchor
+            anchor = MarkerAnchor(marker)
         if mode == "revisit":
             if location is None or not store.exists(location):
                 raise ValueError(f"location {location!r} has no stored map in {store.root}: revisit needs one "
                                  "(build it with --mode incremental first)")
-            tsdf, _ = store.load(location)
+            tsdf, header = store.load(location)
+            from .marker import MARKER_META_KEY
+            stored_markers = dict((header.get("extra") or {}).get(MARKER_META_KEY) or {})
             if relocalise:
                 from .relocalise import Relocaliser, RevisitAligner
                 t0 = time.perf_counter()
                 aligner = RevisitAligner(Relocaliser(tsdf))
                 log(f"revisit: relocalising against {location!r} ({tsdf.num_blocks} blocks; "
                     f"map features in {time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
-        pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner)
+        pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
+                             stored_markers=stored_markers if relocalise else None)
         reloc_wall_s = None
         t_save = time.perf_counter()
         extra = {}
@@ -182,7 +194,21 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                     "the stored map is left as it was, the session's own map is in the outputs")
             else:
                 from .relocalise import ALIGNMENT_META_KEY, alignment_record
-                meta[ALIGNMENT_META_KEY] = {store.session_id: alignment_record(aligner.accepted, store.session_id)}
+                if pipe.aligned_by == "marker":
+                    a = pipe.marker_alignment
+                    rec = {"session_id": store.session_id, "map_T_session": pipe.map_T_session.tolist(),
+                           "accepted": True, "keyframes": pipe.aligned_at_keyframe, "marker_id": a["marker_id"],
+                           "observations": a["observations"], "spread_m": a["spread_m"],
+                           "spread_deg": a["spread_deg"], "time_utc": utc_now()}
+                else:
+                    rec = alignment_record(aligner.accepted, store.session_id)
+                meta[ALIGNMENT_META_KEY] = {store.session_id: {**rec, "method": pipe.aligned_by}}
+        if anchor is not None and pipe.map_T_session is not None and not pipe.relocalisation_failed:
+            from .marker import MARKER_META_KEY
+            new = {k: v for k, v in anchor.records(pipe.map_T_session).items() if k not in stored_markers}
+            if new:
+                meta[MARKER_META_KEY] = new
+                log(f"markers recorded in the map: {', '.join(sorted(new))}")
     outputs.close()
     tsdf = pipe.tsdf
     if tsdf.num_blocks == 0:
@@ -211,12 +237,16 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
 
 def _may_save(pipe: DepthPipeline) -> bool:
     """A revisit's map is saved only once the session is aligned to it."""
-    return pipe.aligner is None or (pipe.map_T_session is not None and not pipe.relocalisation_failed)
+    return pipe.map_T_session is not None and not pipe.relocalisation_failed
 
 
 def _reloc_line(pipe: DepthPipeline, wall_s: float) -> str:
     if pipe.relocalisation_failed:
         return f"revisit: gave up relocalising after {pipe.aligner.keyframes_seen} keyframes ({wall_s:.1f} s)"
+    if pipe.aligned_by == "marker":
+        m = pipe.marker_alignment
+        return (f"revisit: aligned by marker {m['marker_id']} ({m['observations']} views, spread "
+                f"{m['spread_m'] * 100:.1f} cm / {m['spread_deg']:.1f} deg) after {wall_s:.1f} s; hints from now on")
     a = pipe.aligner.accepted
     return (f"revisit: aligned to the stored map at keyframe {pipe.aligned_at_keyframe} after {wall_s:.1f} s "
             f"(fitness {a.fitness:.2f}, rmse {a.rmse_m * 100:.2f} cm, agree {a.visible_agree:.2f}); hints from now on")
@@ -224,11 +254,11 @@ def _reloc_line(pipe: DepthPipeline, wall_s: float) -> str:
 
 def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:
     """What timings.json records of a revisit's relocalisation."""
-    acc = aligner.accepted
-    return {"accepted": acc is not None, "keyframes_to_accept": pipe.aligned_at_keyframe,
-            "wall_s_to_accept": None if acc is None else round(wall_s, 2),
+    ok = pipe.aligned_by is not None
+    return {"accepted": ok, "method": pipe.aligned_by, "keyframes_to_accept": pipe.aligned_at_keyframe,
+            "wall_s_to_accept": None if not ok else round(wall_s, 2),
             "compute_s": round(aligner.time_s, 2), "attempts": len(aligner.attempts),
-            "map_T_session": None if acc is None else np.asarray(acc.map_T_session).tolist(),
+            "map_T_session": None if not ok else np.asarray(pipe.map_T_session).tolist(),
             "last_reason": aligner.attempts[-1].reason if aligner.attempts else "no attempt (too few keyframes)",
             "gave_up": bool(aligner.gave_up)}
 
