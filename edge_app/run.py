@@ -15,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from .alloc import release_memory
 from .depth_io import write_depth_png
 from .depth_model import DepthModel
 from .map_file import utc_now
@@ -112,6 +113,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             return {}
         t0 = time.perf_counter()
         info = store.save(location, tsdf, meta)
+        # the encoder's copies of the map (tens of MB) are freed now; with the CLI's allocator
+        # settings RSS would keep them (measured: +63 MB after the first periodic save)
+        release_memory()
         save_ms.append((time.perf_counter() - t0) * 1000)
         return info
 
@@ -211,6 +215,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 log(f"markers recorded in the map: {', '.join(sorted(new))}")
     outputs.close()
     tsdf = pipe.tsdf
+    rss.append((pipe.stats.frames, round(rss_mb(), 1), tsdf.num_blocks))   # before the final save and mesh
     if tsdf.num_blocks == 0:
         raise ValueError(f"no keyframe was predicted from {pipe.stats.frames} frames "
                          f"({pipe.stats.no_pose} without a valid pose): nothing to save")
@@ -222,7 +227,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     pipe.stats.timings_ms["save"] = save_ms
     summary = {**pipe.stats.summary(), **extra, "mode": mode, "model": model.model_id, "location": location,
                "map": saved, "wall_s": round(time.perf_counter() - t_start, 2),
-               "rss_mb_blocks": rss + [(pipe.stats.frames, round(rss_mb(), 1), tsdf.num_blocks)],
+               "rss_mb_blocks": rss, "rss_mb_after_save_and_mesh": round(rss_mb(), 1),
                "tsdf_blocks": tsdf.num_blocks,
                "mesh": str(out / "mesh.ply"), "mesh_triangles": len(mesh.triangles)}
     if ground_truth is not None:

@@ -25,6 +25,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
+from .alloc import release_memory
 from .geometry import invert_T
 
 _CPU = o3c.Device("CPU:0")
@@ -148,7 +149,13 @@ class TsdfMap:
         so new blocks are zeroed here: weight 0 = never observed."""
         hm = self.vbg.hashmap()
         kt = o3c.Tensor(np.ascontiguousarray(keys_n3, dtype=np.int32))
+        capacity = hm.capacity()
         new_buf, new_mask = hm.activate(kt)
+        if hm.capacity() != capacity:
+            # the hash map doubled and freed its old buffers: hand them back to the system, or
+            # with the CLI's allocator settings (edge_app/alloc.py) RSS keeps them (measured on
+            # a growing map: +132 MB instead of +66 MB at the 16k -> 32k block step)
+            release_memory()
         new_buf = new_buf.numpy().astype(np.int64)[new_mask.numpy().astype(bool)]
         if len(new_buf):
             self._keys_cache = None
