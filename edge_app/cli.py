@@ -202,6 +202,10 @@ def cmd_eval_model(args) -> int:
                              frames=args.frames, out_dir=args.keep)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"))
     _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "results": results})
+    if args.record:
+        from .model_eval import record_in_manifest
+        key = record_in_manifest(args.model, args.record, args.precision, results, str(args.dataset))
+        print(f"recorded as metrics.{key} in {Path(args.model) / 'manifest.json'}")
     return 0
 
 
@@ -413,6 +417,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
     p.add_argument("--json", default=None)
+    p.add_argument("--record", default=None, metavar="NAME",
+                   help="also write the table into the model folder's manifest as metrics.NAME_PRECISION "
+                        "(e.g. 7scenes_dev)")
 
     p = add(ev, "revisit", cmd_eval_revisit, "first visit on frames before --split builds a map; the rest is "
             "revisited with aligned poses and with randomly moved poses (relocalising first); Abs Rel, "

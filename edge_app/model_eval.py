@@ -39,6 +39,30 @@ def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, ou
     return res
 
 
+def record_in_manifest(model_dir, name: str, precision: str, results: list[dict], dataset: str) -> str:
+    """Write `results` into the model folder's manifest as metrics["<name>_<precision>"] (the
+    manifest's sha256 entries cover the ONNX files only, so this does not invalidate them)."""
+    import datetime
+    import json
+    import re
+    if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", name):
+        raise ValueError(f"metrics name must be 1-64 letters, digits, '_' or '-', got {name!r}")
+    path = Path(model_dir) / "manifest.json"
+    manifest = json.loads(path.read_text())
+    key = f"{name}_{precision}"
+    metrics = manifest.setdefault("metrics", {})
+    metrics["measured"] = (f"{datetime.date.today().isoformat()}, `edge-app eval model --record` (DVMVS keyframes, "
+                           "past-only sources except offline pass 2, metrics at the ground truth's resolution)")
+    metrics[key] = {"dataset": dataset, **{
+        r["mode"]: {**{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r["mean"].items()},
+                    "ms_per_keyframe": round(r["per_keyframe_ms"], 1), "hint_coverage": round(r["hint_coverage"], 3)}
+        for r in results}}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+    tmp.replace(path)
+    return key
+
+
 def format_modes_table(results: list[dict], title: str | None = None) -> str:
     """One row per mode: Abs Diff, Abs Rel, Sq Rel, δ<1.05, δ<1.25, hint coverage, ms/keyframe."""
     head = f"{'mode':12s} {'Abs Diff':>9s} {'Abs Rel':>8s} {'Sq Rel':>8s} {'δ<1.05':>7s} {'δ<1.25':>7s} " \

@@ -184,3 +184,20 @@ def test_run_feeds_the_serial_link_with_each_keyframe(room, model, tmp_path):
         assert list(last.distances) == obstacle_distances(kfs[-1].depth_hw, kfs[-1].K_33)["distances"]
     finally:
         os.close(slave)
+
+
+def test_eval_revisit_compares_moved_poses_with_aligned_ones(room, tmp_path):
+    """`eval revisit`: a first visit, the aligned revisit and one revisit with moved poses
+    (relocalising first) all run, are scored, and leave the first visit's map as it was."""
+    from edge_app.eval_revisit import evaluate_revisits, format_revisits
+    model = DepthModel(precision="int8")
+    res = evaluate_revisits(room, model, split=20, trials=1, log=lambda *a: None, out_dir=tmp_path)
+    row = res["trial_rows"][0]
+    assert res["aligned"]["keyframes"] >= 3 and 0 < res["aligned"]["abs_rel"] < 5
+    assert row["keyframes"] >= 3 and 0 < row["abs_rel"] < 5 and row["attempts"] >= 0
+    # a refused session never touches the stored map; an accepted one reports its error
+    assert row["map_saved"] == row["accepted"]
+    assert ("error_cm" in row) == row["accepted"]
+    assert res["summary"]["trials"] == 1 and "aligned poses" in format_revisits(res)
+    with pytest.raises(ValueError, match="split"):
+        evaluate_revisits(room, model, split=0, trials=1)
