@@ -114,7 +114,10 @@ class DepthPipeline:
         # map_T_session (4x4, metres): None while the aligner has not accepted one
         self.map_T_session: Optional[np.ndarray] = (None if aligner is not None or (mode == "revisit" and stored_markers)
                                                      else np.eye(4))
-        self.pending: list[Keyframe] = []   # predicted before the alignment, not fused yet
+        # predicted before the alignment, not fused yet: (keyframe, its model inputs for a re-prediction)
+        self.pending: list[tuple[Keyframe, tuple]] = []
+        self.revised: list[Keyframe] = []   # re-predicted with the stored hint once aligned; drained by the caller
+        self.repredicted = 0
         self.relocalisation_failed = False
         self.aligned_at_keyframe: Optional[int] = None   # predicted keyframes before acceptance
         # optional marker anchor (`edge_app.marker`): observed in every posed frame (per-frame
@@ -165,11 +168,12 @@ class DepthPipeline:
         if not src:
             st.no_sources += 1
             return None
-        kf = self._predict(frame.frame_id, prep, feats, T, [pool[i][1] for i in src], [pool[i][0] for i in src],
+        src_feats, src_poses = [pool[i][1] for i in src], [pool[i][0] for i in src]
+        kf = self._predict(frame.frame_id, prep, feats, T, src_feats, src_poses,
                            hint=self.mode != "no-hint" and self.map_T_session is not None,
                            min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed
                            else 0.0, t=t)
-        self._fuse(kf, t)
+        self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))
         st.predicted += 1
         for k, v in t.items():
             if k != "encoder":
@@ -196,9 +200,9 @@ class DepthPipeline:
         cov = float(np.count_nonzero(hint_d) / hint_d.size) if hint_d is not None else 0.0
         return Keyframe(frame_id, depth, K_out, T, cov, t)
 
-    def _fuse(self, kf: Keyframe, t: dict) -> None:
+    def _fuse(self, kf: Keyframe, t: dict, redo=None) -> None:
         if self.map_T_session is None:
-            self._align(kf, t)
+            self._align(kf, t, redo)
             return
         t0 = time.perf_counter()
         self.tsdf.integrate(kf.depth_hw, kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
@@ -221,6 +225,10 @@ class DepthPipeline:
             self._settle(accepted=False)
 
     def _settle(self, accepted: bool, map_T_session=None, by: str = "geometry") -> None:
+        """Alignment found (or not): fuse the kept keyframes. Found: each is first predicted
+        again with the stored map's hint (its prepared image, features and sources were kept),
+        and the new prediction replaces it in `revised`: the first keyframes of a revisit
+        then get the stored map's benefit too, for one extra predict each."""
         if accepted:
             if map_T_session is None:
                 map_T_session = self.aligner.accepted.map_T_session
@@ -232,16 +240,22 @@ class DepthPipeline:
             self.tsdf = TsdfMap(self.tsdf.config)
             self.map_T_session = np.eye(4)      # from now on "the map" is the session's own
             self.decay = 1.0
-        for k in self.pending:
+        for k, redo in self.pending:
+            if accepted and redo is not None and self.mode != "no-hint":
+                prep, feats, src_feats, src_poses = redo
+                k = self._predict(k.frame_id, prep, feats, k.world_T_cam, src_feats, src_poses, hint=True,
+                                  min_conf=0.0, t={})
+                self.revised.append(k)
+                self.repredicted += 1
             self.tsdf.integrate(k.depth_hw, k.K_33, self.map_T_session @ k.world_T_cam, conflict_decay=self.decay)
         self.pending.clear()
 
-    def _align(self, kf: Keyframe, t: dict) -> None:
+    def _align(self, kf: Keyframe, t: dict, redo=None) -> None:
         """Before an accepted alignment: keep the keyframe aside and give it to the aligner;
         on acceptance fuse the kept keyframes into the stored map through the alignment, on
         giving up into a fresh map in the session's frame."""
         t0 = time.perf_counter()
-        self.pending.append(kf)
+        self.pending.append((kf, redo))
         if self.aligner is None:        # marker only: wait for the marker
             return
         self.aligner.add_keyframe(kf.depth_hw, kf.K_33, kf.world_T_cam)
@@ -250,7 +264,7 @@ class DepthPipeline:
             return
         t0 = time.perf_counter()
         self._settle(accepted=self.aligner.accepted is not None)
-        t["fusion"] = (time.perf_counter() - t0) * 1000
+        t["relocalise"] += (time.perf_counter() - t0) * 1000    # re-predictions and fusion of the kept keyframes
 
 
 def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Callable[[str], None]] = None,

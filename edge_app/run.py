@@ -171,6 +171,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 if n % 100 == 0:
                     rss.append((n, round(rss_mb(), 1), pipe.tsdf.num_blocks))
                 kf = pipe.process(f)
+                for r in pipe.revised:          # keyframes predicted again once the revisit was aligned
+                    outputs.add(r)
+                pipe.revised.clear()
                 if aligner is not None and reloc_wall_s is None and pipe.map_T_session is not None:
                     reloc_wall_s = time.perf_counter() - t_start
                     log(_reloc_line(pipe, reloc_wall_s))
@@ -261,6 +264,7 @@ def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:
     """What timings.json records of a revisit's relocalisation."""
     ok = pipe.aligned_by is not None
     return {"accepted": ok, "method": pipe.aligned_by, "keyframes_to_accept": pipe.aligned_at_keyframe,
+            "repredicted_keyframes": pipe.repredicted,
             "wall_s_to_accept": None if not ok else round(wall_s, 2),
             "compute_s": round(aligner.time_s, 2), "attempts": len(aligner.attempts),
             "map_T_session": None if not ok else np.asarray(pipe.map_T_session).tolist(),

@@ -105,14 +105,18 @@ def test_revisit_aligned_by_the_stored_marker(marked, tmp_path):
     run_session(frames[:24], model, "incremental", "room", tmp_path / "a", store, marker=CFG)
     _, header = store.load("room")
     assert "7" in header["extra"][MARKER_META_KEY]
-    s = run_session(_moved(frames, SESSION_T_MAP), model, "revisit", "room", tmp_path / "b", store,
-                    marker=CFG, ground_truth=seq)
+    # the revisit starts where the marker is out of view: its first keyframes wait, unfused,
+    # and are predicted again with the stored hint once the marker has aligned the session
+    s = run_session(_moved(frames[20:] + frames[:20], SESSION_T_MAP), model, "revisit", "room", tmp_path / "b",
+                    store, marker=CFG, ground_truth=seq)
     r = s["relocalisation"]
     assert r["accepted"] and r["method"] == "marker"
+    assert r["keyframes_to_accept"] >= 2 and r["repredicted_keyframes"] == r["keyframes_to_accept"]
+    assert len(list((tmp_path / "b" / "depth").glob("*.png"))) == s["predicted"]
     shift, rot = alignment_error(np.asarray(r["map_T_session"]), invert_T(SESSION_T_MAP),
                                  np.array([f.world_T_cam[:3, 3] for f in frames]))
     assert shift < 0.02 and rot < 1.0, (shift, rot)
-    assert s["hint_coverage_mean"] > 0.3 and s["map"]["generation"] == 2
+    assert s["hint_coverage_mean"] > 0.1 and s["map"]["generation"] == 2
     rec = store.load("room")[1]["extra"][ALIGNMENT_META_KEY][store.session_id]
     assert rec["method"] == "marker" and rec["marker_id"] == 7
     assert "marker" in s["stages_ms"]
