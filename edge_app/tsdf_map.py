@@ -293,7 +293,8 @@ class TsdfMap:
                 weight_threshold=1e-6, trunc_voxel_multiplier=self.config.trunc_voxels,
                 range_map_down_factor=RANGE_MAP_DOWN)
 
-        if fragments > self._fragment_capacity:
+        # 1.25: our estimate runs a few % under Open3D's count (seen: 3033 needed, 3003 held)
+        if fragments * 1.25 > self._fragment_capacity:
             # Open3D's ray cast keeps a buffer of range-map fragments and, when a call needs more
             # than it holds, grows it but returns that call's image empty or in part. Grow it
             # ahead of need with a throw-away cast over the blocks listed three times (at the
