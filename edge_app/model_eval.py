@@ -57,6 +57,11 @@ def record_in_manifest(model_dir, name: str, precision: str, results: list[dict]
         r["mode"]: {**{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r["mean"].items()},
                     "ms_per_keyframe": round(r["per_keyframe_ms"], 1), "hint_coverage": round(r["hint_coverage"], 3)}
         for r in results}}
+    a, b = metrics.get(f"{name}_int8"), metrics.get(f"{name}_fp32")
+    if a and b:     # both precisions recorded: the int8 change of Abs Rel per mode (%)
+        metrics[f"{name}_int8_vs_fp32_abs_rel_change_pct"] = {
+            m: round(100 * (a[m]["abs_rel"] / b[m]["abs_rel"] - 1), 2)
+            for m in a if m in b and isinstance(a[m], dict) and isinstance(b[m], dict)}
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")
     tmp.replace(path)

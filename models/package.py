@@ -205,7 +205,12 @@ def main(argv=None) -> int:
                 "hint_stage_from_step": ck["state"]["hints"], "train_seeds": splits["train"],
                 "val_seeds": splits["val"], "extra_sequences": args.get("extra", "[]"),
                 "textures": "textures/permissive (no dtd10)", "lr": args.get("lr"),
-                "batch": args.get("batch"), "train_seconds": round(ck["state"]["train_seconds"])}
+                "batch": args.get("batch"), "train_seconds": round(ck["state"]["train_seconds"]),
+                "hint_scenes": args.get("hint_scenes")}
+    val_log = a.run / "val.jsonl"
+    if val_log.is_file():        # the run's held-out validation, up to the packaged step
+        recs = [json.loads(x) for x in val_log.read_text().splitlines() if x.strip()]
+        training["validation"] = [r for r in recs if r["step"] <= ck["state"]["step"]]
     manifest = build_model_folder(net, a.out, seqs, a.calib_samples, training, {"scenes": calib_seeds})
     f = manifest["files"]
     lat = {}
