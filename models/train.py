@@ -11,6 +11,9 @@ network predicts every training and validation frame without a hint, the predict
 into TSDFs (`models.hints`), and from then on samples get no hint (50%), a hint from the whole
 sequence's TSDF (25%) or from the TSDF of the frames before the current one (25%).
 
+`--hint-refresh-every N` makes the hints again from the current network once the ones in use
+are N steps old (a new `OUT/hints_stepS` folder; the old one can then be deleted).
+
 Logs: a progress line every `--log-every` steps (loss parts, samples/s, ETA) and validation
 metrics on held-out seeds every `--val-every` steps, appended to `OUT/val.jsonl`.
 """
@@ -112,6 +115,10 @@ def main(argv=None) -> int:
                     help="make hints for only this many synthetic training rooms, evenly spread (0 = all); "
                          "the extra sequences and the validation rooms always get them. Hint generation "
                          "costs ~15 s per room on 2 CPU cores; samples of rooms without hints get none")
+    ap.add_argument("--hint-refresh-every", type=int, default=0,
+                    help="make the hints again from the current network when the hints in use are this many "
+                         "steps old (0 = never): a network that has outgrown the one that made its hints "
+                         "learns little from them. Idempotent across resumes")
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-samples", type=int, default=160)
     ap.add_argument("--log-every", type=int, default=25)
@@ -209,9 +216,11 @@ def main(argv=None) -> int:
         if time.perf_counter() > deadline:
             log(f"time limit of {a.hours} h reached")
             break
-        if state["hints"] is None and state["step"] >= a.hint_from:
+        stale = (state["hints"] is not None and a.hint_refresh_every > 0
+                 and state["step"] - state["hints"] >= a.hint_refresh_every)
+        if (state["hints"] is None and state["step"] >= a.hint_from) or stale:
             state["hints"] = state["step"]
-            checkpoint(" (hint stage starts)")
+            checkpoint(" (hints refreshed)" if stale else " (hint stage starts)")
             hints_ready = attach_hints()
             if not hints_ready:
                 break

@@ -133,3 +133,23 @@ def test_hint_scenes_limits_hint_generation_to_a_spread_subset(synth_root, tmp_p
                  "--val-every", "100", "--log-every", "1", "--threads", "2", "--steps", "2",
                  "--hint-scenes", "1"]) == 0
     assert sorted(p.stem for p in (out / "hints_step1").glob("*.npz")) == ["scene_01000", "scene_09000"]
+
+
+def test_hint_refresh_makes_new_hints_from_the_current_network(synth_root, tmp_path):
+    """`--hint-refresh-every 2`: hints made at step 1 are replaced by hints made at step 3, from
+    the network of step 3 (a frozen copy per hint set), and a resume does not refresh again."""
+    from models.train import main
+    out = tmp_path / "run"
+    args = ["--data", str(synth_root), "--out", str(out), "--batch", "2", "--hint-from", "1",
+            "--val-every", "100", "--log-every", "1", "--threads", "2", "--hint-refresh-every", "2"]
+    assert main(args + ["--steps", "4"]) == 0
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["state"]["hints"] == 3
+    a, b = np.load(out / "hints_step1" / "scene_01000.npz"), np.load(out / "hints_step3" / "scene_01000.npz")
+    assert a["full_d"].shape == b["full_d"].shape and not np.array_equal(a["full_d"], b["full_d"])
+    n1 = torch.load(out / "hints_step1_net.pt", weights_only=False)["net"]
+    n3 = torch.load(out / "hints_step3_net.pt", weights_only=False)["net"]
+    assert not torch.equal(n1["heads.3.weight"], n3["heads.3.weight"])
+    assert main(args + ["--steps", "5"]) == 0
+    assert torch.load(out / "last.pt", weights_only=False)["state"]["hints"] == 3
+    assert "hints refreshed" in (out / "train.log").read_text()
