@@ -147,8 +147,9 @@ def cmd_run(args) -> int:
         print(format_depth_table(summary["metrics"], title="depth against the source's ground truth"))
     if "relocalisation" in summary:
         r = summary["relocalisation"]
-        print(f"relocalisation: {'accepted at keyframe %s after %.1f s' % (r['keyframes_to_accept'], r['wall_s_to_accept']) if r['accepted'] else 'not accepted (' + r['last_reason'] + ')'}"
-              f"; {r['attempts']} attempts, {r['compute_s']:.1f} s of registration")
+        outcome = (f"accepted ({r['method']}) at keyframe {r['keyframes_to_accept']} after {r['wall_s_to_accept']:.1f} s"
+                   if r["accepted"] else f"not accepted ({r['last_reason']})")
+        print(f"relocalisation: {outcome}; {r['attempts']} attempts, {r['compute_s']:.1f} s of registration")
     if summary["map"]:
         print(f"map saved as location {args.location!r} (generation {summary['map']['generation']}, "
               f"{summary['map']['size_bytes'] / 1e6:.2f} MB); mesh {summary['mesh']}; outputs in {args.out}")

@@ -17,6 +17,7 @@ Each run scores every predicted keyframe at the ground truth's resolution.
 """
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -26,21 +27,18 @@ import numpy as np
 from .bench_reloc import gravity_up, random_session_T
 from .depth_model import DepthModel
 from .geometry import invert_T
-from .map_store import MapStore
+from .map_store import CURRENT, LOCK, MapStore
 from .relocalise import alignment_error
 from .run import run_session
 
 LOCATION = "revisit-eval"
 
 
-def _frames(seq, lo: int, hi: int, session_T_map=None) -> list:
-    out = []
-    for i in range(lo, hi):
-        f = seq.read(i)
-        if session_T_map is not None and f.has_valid_pose:
-            f.world_T_cam = session_T_map @ np.asarray(f.world_T_cam, np.float64)
-        out.append(f)
-    return out
+def moved_frames(frames: list, session_T_map: np.ndarray) -> list:
+    """Copies of `frames` with every valid pose premultiplied by `session_T_map` (the images
+    are shared, not copied: each trial reuses the frames decoded once)."""
+    return [dataclasses.replace(f, world_T_cam=session_T_map @ np.asarray(f.world_T_cam, np.float64))
+            if f.has_valid_pose else f for f in frames]
 
 
 def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10, seed: int = 0,
@@ -50,9 +48,10 @@ def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10
     n = len(seq)
     if not 0 < split < n:
         raise ValueError(f"split must be inside the sequence (1..{n - 1}), got {split}")
-    poses = [f.world_T_cam for f in (seq.read(i) for i in range(split)) if f.has_valid_pose]
-    up = gravity_up(poses)
-    revisit_poses = [f.world_T_cam for f in (seq.read(i) for i in range(split, n)) if f.has_valid_pose]
+    first_frames = [seq.read(i) for i in range(split)]      # decoded once for all runs
+    revisit_frames = [seq.read(i) for i in range(split, n)]
+    up = gravity_up([f.world_T_cam for f in first_frames if f.has_valid_pose])
+    revisit_poses = [f.world_T_cam for f in revisit_frames if f.has_valid_pose]
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(out_dir) if out_dir else Path(tmp)
@@ -61,22 +60,22 @@ def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10
             store.delete(LOCATION)
         quiet = lambda *a: None  # noqa: E731
         t0 = time.perf_counter()
-        first = run_session(_frames(seq, 0, split), model, "incremental", LOCATION, root / "first", store,
+        first = run_session(first_frames, model, "incremental", LOCATION, root / "first", store,
                             ground_truth=seq, log=quiet)
         log(f"first visit (frames 0-{split - 1}): {first['predicted']} keyframes, Abs Rel "
             f"{first['metrics']['abs_rel']:.4f}, map {first['tsdf_blocks']} blocks ({time.perf_counter() - t0:.0f} s)")
         base_gen = store.info(LOCATION)["generation"]
         # each revisit starts from the first visit's map: keep its file and put it back after every run
-        map_file = store.folder(LOCATION) / "map.edt"
+        map_file = store.folder(LOCATION) / CURRENT
         pristine = map_file.read_bytes()
 
         def restore():
             for p in store.folder(LOCATION).iterdir():
-                if p.name != map_file.name and p.is_file() and not p.name.endswith(".lock"):
+                if p.is_file() and p.name not in (CURRENT, LOCK):
                     p.unlink()
             map_file.write_bytes(pristine)
 
-        aligned = run_session(_frames(seq, split, n), model, "revisit", LOCATION, root / "aligned", store,
+        aligned = run_session(revisit_frames, model, "revisit", LOCATION, root / "aligned", store,
                               ground_truth=seq, log=quiet, relocalise=False)
         restore()
         log(f"aligned revisit (frames {split}-{n - 1}): Abs Rel {aligned['metrics']['abs_rel']:.4f}, "
@@ -85,7 +84,7 @@ def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10
         for k in range(trials):
             s_T_m = random_session_T(rng, up)
             t0 = time.perf_counter()
-            r = run_session(_frames(seq, split, n, s_T_m), model, "revisit", LOCATION, root / f"trial{k}", store,
+            r = run_session(moved_frames(revisit_frames, s_T_m), model, "revisit", LOCATION, root / f"trial{k}", store,
                             ground_truth=seq, log=quiet)
             wall = time.perf_counter() - t0
             rel = r["relocalisation"]
@@ -106,7 +105,8 @@ def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10
                 f"{row['wall_s_to_accept']:.1f} s, error {row.get('error_cm')} cm / {row.get('error_deg')} deg"
                 if row["accepted"] else f"refused ({row['last_reason'][:90]})")
                 + f"; Abs Rel {row['abs_rel']:.4f} ({wall:.0f} s)")
-        assert store.info(LOCATION)["generation"] == base_gen
+        if store.info(LOCATION)["generation"] != base_gen:
+            raise RuntimeError("eval revisit: the first visit's map was not restored between runs")
     acc = [r for r in rows if r["accepted"]]
     good = [r for r in acc if r["error_cm"] <= 5 and r["error_deg"] <= 2]
     ratio = [r["abs_rel"] / aligned["metrics"]["abs_rel"] for r in rows]

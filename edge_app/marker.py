@@ -149,9 +149,12 @@ class MarkerAnchor:
                 "spread_m": float(max(np.linalg.norm(T[:3, 3] - t) for T in good)),
                 "spread_deg": float(max(_rot_deg(R.T @ T[:3, :3]) for T in good))}
 
-    def records(self, map_T_session: np.ndarray = np.eye(4)) -> dict:
+    def records(self, map_T_session: Optional[np.ndarray] = None) -> dict:
         """{str(id): record} of every marker with a consensus pose, in the map frame
-        (`map_T_session` @ this session's estimate), for the map header."""
+        (`map_T_session` @ this session's estimate; None: the session's frame is the map's),
+        for the map header."""
+        if map_T_session is None:
+            map_T_session = np.eye(4)
         out = {}
         for mid in sorted(self.observations):
             e = self.estimate(mid)

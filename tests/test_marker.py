@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from edge_app.datasets import OwnSequence
+from edge_app.eval_revisit import moved_frames
 from edge_app.geometry import invert_T
 from edge_app.marker import MARKER_META_KEY, MarkerAnchor, MarkerConfig, MarkerDetector
 from edge_app.relocalise import ALIGNMENT_META_KEY, alignment_error
@@ -39,15 +40,6 @@ def marked(tmp_path_factory):
     return seq, [paint_marker(f, world_T_marker, CFG.size_m, tex) for f in frames], world_T_marker
 
 
-def _moved(frames, session_T_map):
-    out = []
-    for f in frames:
-        g = type(f)(**{**f.__dict__})
-        g.world_T_cam = session_T_map @ f.world_T_cam
-        out.append(g)
-    return out
-
-
 def test_marker_pose_from_painted_frames(marked):
     _, frames, truth = marked
     anchor = MarkerAnchor(CFG)
@@ -69,7 +61,7 @@ def test_alignment_of_a_moved_session_from_the_marker(marked):
     stored = first.records()
     assert list(stored) == ["7"] and stored["7"]["size_m"] == 0.40
     second = MarkerAnchor(CFG)
-    for f in _moved(frames[:20], SESSION_T_MAP):
+    for f in moved_frames(frames[:20], SESSION_T_MAP):
         second.observe(f.rgb_hw3, f.K_33, f.world_T_cam)
     a = second.alignment_to(stored)
     assert a is not None and a["marker_id"] == 7
@@ -107,7 +99,7 @@ def test_revisit_aligned_by_the_stored_marker(marked, tmp_path):
     assert "7" in header["extra"][MARKER_META_KEY]
     # the revisit starts where the marker is out of view: its first keyframes wait, unfused,
     # and are predicted again with the stored hint once the marker has aligned the session
-    s = run_session(_moved(frames[20:] + frames[:20], SESSION_T_MAP), model, "revisit", "room", tmp_path / "b",
+    s = run_session(moved_frames(frames[20:] + frames[:20], SESSION_T_MAP), model, "revisit", "room", tmp_path / "b",
                     store, marker=CFG, ground_truth=seq)
     r = s["relocalisation"]
     assert r["accepted"] and r["method"] == "marker"

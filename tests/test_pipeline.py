@@ -194,7 +194,7 @@ def test_eval_revisit_compares_moved_poses_with_aligned_ones(room, tmp_path):
     res = evaluate_revisits(room, model, split=20, trials=1, log=lambda *a: None, out_dir=tmp_path)
     row = res["trial_rows"][0]
     assert res["aligned"]["keyframes"] >= 3 and 0 < res["aligned"]["abs_rel"] < 5
-    assert row["keyframes"] >= 3 and 0 < row["abs_rel"] < 5 and row["attempts"] >= 0
+    assert row["keyframes"] >= 3 and 0 < row["abs_rel"] < 5
     # a refused session never touches the stored map; an accepted one reports its error
     assert row["map_saved"] == row["accepted"]
     assert ("error_cm" in row) == row["accepted"]
