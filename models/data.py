@@ -97,21 +97,29 @@ def build_samples(seq: TrainSequence, n_sources: int, min_keyframes: int = 2) ->
     return out
 
 
-def _jitter(rng: np.random.Generator):
+def _jitter(rng: np.random.Generator, camera: bool = True):
     """One colour jitter for all images of a sample: brightness, contrast, saturation, per-channel
-    gain (white balance)."""
+    gain (white balance). `camera`: also, per image, what a real sensor adds and the renderer
+    does not: a soft lens / motion blur (half of the images, sigma 0.3-1.2 px at 256x192) and
+    pixel noise (sigma up to 2.5 grey levels)."""
     b = rng.uniform(0.75, 1.25)
     c = rng.uniform(0.75, 1.25)
     s = rng.uniform(0.7, 1.3)
     gain = rng.uniform(0.92, 1.08, 3).astype(np.float32)
+    noise_sigma = rng.uniform(0.0, 2.5 / 255.0) if camera else 0.0
 
     def apply(rgb_hw3: np.ndarray) -> np.ndarray:
         x = rgb_hw3.astype(np.float32) / 255.0
+        if camera and rng.random() < 0.5:
+            sigma = rng.uniform(0.3, 1.2) * rgb_hw3.shape[1] / 256.0
+            x = cv2.GaussianBlur(x, (0, 0), sigma)
         grey = x.mean(axis=2, keepdims=True)
         x = grey + (x - grey) * s
         x = (x - x.mean()) * c + x.mean()
-        x = np.clip(x * b * gain, 0, 1)
-        return (x * 255.0 + 0.5).astype(np.uint8)
+        x = x * b * gain
+        if noise_sigma:
+            x = x + rng.normal(0.0, noise_sigma, x.shape).astype(np.float32)
+        return (np.clip(x, 0, 1) * 255.0 + 0.5).astype(np.uint8)
     return apply
 
 

@@ -246,7 +246,8 @@ def main(argv=None) -> int:
             continue
         state["bad_run"] = 0
         for g in opt.param_groups:
-            g["lr"] = a.lr * min(1.0, (state["step"] + 1) / a.warmup)
+            # warm-up from the start, or again from a restart without optimiser state (models.recover)
+            g["lr"] = a.lr * min(1.0, (state["step"] - state.get("warm_from", 0) + 1) / state.get("warmup", a.warmup))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
