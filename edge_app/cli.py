@@ -131,7 +131,7 @@ def cmd_run(args) -> int:
         summary = run_session(source, model, args.mode, args.location, args.out, MapStore(args.maps),
                               ground_truth=None if args.no_metrics else gt,
                               progress=None if args.quiet else _progress, hint_band_px=args.hint_band,
-                              relocalise=not args.same_world, marker=marker,
+                              relocalise=not args.same_world, marker=marker, landmarks=not args.no_landmarks,
                               on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
@@ -452,6 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--same-world", action="store_true",
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")
+    p.add_argument("--no-landmarks", action="store_true",
+                   help="do not triangulate image features into the location's landmarks (saves ~25 ms per "
+                        "keyframe; a revisit then relocalises from geometry alone)")
     p.add_argument("--marker-size", type=float, default=None,
                    help="look for an ArUco marker of this side (m) fixed at the site: recorded in the map on a "
                         "first visit, aligns a revisit as soon as it is seen")

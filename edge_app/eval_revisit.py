@@ -30,6 +30,7 @@ from .geometry import invert_T
 from .map_store import CURRENT, LOCK, MapStore
 from .relocalise import alignment_error
 from .run import run_session
+from .visual_reloc import LANDMARKS_FILE
 
 LOCATION = "revisit-eval"
 
@@ -67,13 +68,14 @@ def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10
         base_gen = store.info(LOCATION)["generation"]
         # each revisit starts from the first visit's map: keep its file and put it back after every run
         map_file = store.folder(LOCATION) / CURRENT
-        pristine = map_file.read_bytes()
+        pristine = {p.name: p.read_bytes() for p in (map_file, store.folder(LOCATION) / LANDMARKS_FILE) if p.exists()}
 
         def restore():
             for p in store.folder(LOCATION).iterdir():
-                if p.is_file() and p.name not in (CURRENT, LOCK):
+                if p.is_file() and p.name not in (*pristine, LOCK):
                     p.unlink()
-            map_file.write_bytes(pristine)
+            for name, data in pristine.items():
+                (store.folder(LOCATION) / name).write_bytes(data)
 
         aligned = run_session(revisit_frames, model, "revisit", LOCATION, root / "aligned", store,
                               ground_truth=seq, log=quiet, relocalise=False)
@@ -90,7 +92,7 @@ def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10
             rel = r["relocalisation"]
             row = {"trial": k, "accepted": rel["accepted"], "keyframes_to_accept": rel["keyframes_to_accept"],
                    "wall_s_to_accept": rel["wall_s_to_accept"], "registration_s": rel["compute_s"],
-                   "attempts": rel["attempts"], "last_reason": rel["last_reason"],
+                   "attempts": rel["attempts"], "method": rel["method"], "last_reason": rel["last_reason"],
                    "abs_rel": r["metrics"]["abs_rel"], "keyframes": r["predicted"],
                    "hint_coverage": r.get("hint_coverage_mean", 0.0), "wall_s": round(wall, 1),
                    "map_saved": bool(r["map"])}

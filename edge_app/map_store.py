@@ -194,6 +194,31 @@ class MapStore:
                 info["previous"] = {"error": str(e)}
         return info
 
+    # ------------------------------------------------------------------ landmarks
+    def load_landmarks(self, name: str):
+        """The location's `visual_reloc.Landmarks` (map frame), or None when it has none yet.
+        A damaged file raises `LandmarkError` and is left as it is."""
+        from .visual_reloc import LANDMARKS_FILE, Landmarks
+        path = self._existing_folder(name) / LANDMARKS_FILE
+        return Landmarks.load(path) if path.exists() else None
+
+    def save_landmarks(self, name: str, landmarks) -> int:
+        """Replace the location's landmarks (crash-safe write); returns the bytes written. The
+        landmarks live in the map's world frame, which no save changes, so they stay valid
+        with either map generation."""
+        from .visual_reloc import LANDMARKS_FILE
+        folder = self.folder(name)
+        folder.mkdir(parents=True, exist_ok=True)
+        with _locked(folder):
+            try:
+                landmarks.save(folder / LANDMARKS_FILE)
+            except OSError as e:
+                if _is_disk_full(e):
+                    raise OSError(e.errno, f"disk full while saving the landmarks of {name!r}: the old "
+                                           f"landmarks file is kept; free space and save again") from e
+                raise
+        return (folder / LANDMARKS_FILE).stat().st_size
+
     # ------------------------------------------------------------------ load
     def load(self, name: str, expect_voxel_size_m: Optional[float] = None):
         """(TsdfMap, header) of the location. `map.edt` when present (refused with a clear

@@ -36,7 +36,8 @@ MODES = ("incremental", "revisit", "offline", "no-hint")
 HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIGN.md §3); revisit and
                                 # offline hint from a whole earlier pass, like the training's full-TSDF hints
 REVISIT_CONFLICT_DECAY = 0.5    # revisit: stored weight x this where a new observation disagrees
-STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "relocalise", "marker", "save")
+STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "landmarks", "relocalise", "marker",
+          "save")
 
 
 @dataclass
@@ -94,7 +95,7 @@ class DepthPipeline:
 
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
                  keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
-                 stored_markers: Optional[dict] = None):
+                 stored_markers: Optional[dict] = None, landmarks=None):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -124,8 +125,12 @@ class DepthPipeline:
         # cost, stage "marker"); in revisit a marker of the stored map aligns the session
         self.marker = marker
         self.stored_markers = stored_markers or {}
-        self.aligned_by: Optional[str] = None              # "marker" or "geometry"
+        self.aligned_by: Optional[str] = None              # "marker", "visual" or "geometry"
         self.marker_alignment: Optional[dict] = None
+        # optional `visual_reloc.LandmarkBuilder`: each predicted keyframe's features are
+        # triangulated into the session's landmarks (stage "landmarks") and, before an
+        # alignment, handed to the aligner
+        self.landmarks = landmarks
 
     def process(self, frame: Frame) -> Optional[Keyframe]:
         st = self.stats
@@ -165,6 +170,8 @@ class DepthPipeline:
         if self.keep_keyframes:
             self.kept.append(_KF(frame.frame_id, T, prep, feats))
         t["keyframe"] += (time.perf_counter() - t0) * 1000
+        if self.landmarks is not None:          # every keyframe, also one without sources yet
+            self._observe_features(frame, T, t)
         if not src:
             st.no_sources += 1
             return None
@@ -207,6 +214,20 @@ class DepthPipeline:
         t0 = time.perf_counter()
         self.tsdf.integrate(kf.depth_hw, kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
         t["fusion"] = (time.perf_counter() - t0) * 1000
+
+    def _observe_features(self, frame: Frame, T: np.ndarray, t: dict) -> None:
+        """Triangulate the keyframe's features into the session's landmarks; before an
+        alignment, give them to the aligner (a visual aligner can accept here, so this very
+        keyframe already gets the stored map's hint)."""
+        t0 = time.perf_counter()
+        features = self.landmarks.add_keyframe(frame.rgb_hw3, frame.K_33, T)
+        t["landmarks"] = (time.perf_counter() - t0) * 1000
+        if self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe"):
+            t0 = time.perf_counter()
+            self.aligner.observe(features)
+            if self.aligner.accepted is not None:
+                self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "visual")
+            t["relocalise"] = (time.perf_counter() - t0) * 1000
 
     def _observe_marker(self, frame: Frame, T: np.ndarray) -> None:
         t0 = time.perf_counter()
@@ -259,11 +280,12 @@ class DepthPipeline:
         if self.aligner is None:        # marker only: wait for the marker
             return
         self.aligner.add_keyframe(kf.depth_hw, kf.K_33, kf.world_T_cam)
-        t["relocalise"] = (time.perf_counter() - t0) * 1000
+        t["relocalise"] = t.get("relocalise", 0.0) + (time.perf_counter() - t0) * 1000
         if self.aligner.accepted is None and not self.aligner.gave_up:
             return
         t0 = time.perf_counter()
-        self._settle(accepted=self.aligner.accepted is not None)
+        self._settle(accepted=self.aligner.accepted is not None,
+                     by=getattr(self.aligner, "accepted_by", None) or "geometry")
         t["relocalise"] += (time.perf_counter() - t0) * 1000    # re-predictions and fusion of the kept keyframes
 
 

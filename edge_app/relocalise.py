@@ -136,13 +136,20 @@ class Alignment:
     session_extent_m: float = 0.0
     time_s: float = 0.0            # wall time of this attempt (RevisitAligner: incl. the cloud)
     keyframes: int = 0             # session keyframes seen at this attempt (RevisitAligner)
-    kind: str = "attempt"          # "attempt" (RANSAC + ICP) or "confirm" (RevisitAligner)
+    kind: str = "attempt"          # "attempt" (RANSAC + ICP), "confirm" (RevisitAligner), "visual"
     confirmed: bool = False        # RevisitAligner: accepted and confirmed by later keyframes
+    inliers: int = 0               # visual: landmark matches consistent with the transform
+    reproj_rmse_px: float = -1.0   # visual: their reprojection RMSE (pixels at the feature scale)
+    agreeing_frames: int = 0       # visual: keyframes with enough inliers of their own
+    surface_samples: int = 0       # visual: session landmarks checked against the map's surfaces
+    surface_ratio: float = 0.0     # visual: their median depth / the map's depth there
+    surface_consistent: float = 0.0  # visual: fraction within 10 % of that ratio
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["map_T_session"] = np.asarray(self.map_T_session, float).tolist()
         d["rmse_m"] = float(self.rmse_m) if np.isfinite(self.rmse_m) else None
+        d["reproj_rmse_px"] = float(self.reproj_rmse_px) if np.isfinite(self.reproj_rmse_px) else None
         return d
 
 
@@ -316,7 +323,8 @@ class Relocaliser:
             constraint = float(np.linalg.eigvalsh(np.asarray(info))[0] / n_in)
         return float(ev.fitness), (float(ev.inlier_rmse) if n_in else float("inf")), constraint
 
-    def visibility(self, views, map_T_session: np.ndarray) -> tuple[float, float, float]:
+    def visibility(self, views, map_T_session: np.ndarray, tolerance_m: Optional[float] = None,
+                   tolerance_rel: Optional[float] = None) -> tuple[float, float, float]:
         """(agree, see_through, overlap) of session views [(depth_hw metres, K_33,
         session_T_cam)] against the stored map rendered at map_T_session @ session_T_cam.
         Over the pixels where both have depth (away from depth edges, where a sub-pixel
@@ -324,7 +332,8 @@ class Relocaliser:
         d_s > d_map + 15 cm + 5 % (the session sees well behind a surface the map holds;
         the wide margin keeps real sensor noise out of it), as fractions of those pixels;
         overlap = those pixels / session depth pixels. d_s < d_map is no evidence (space the
-        map never observed, or a new object)."""
+        map never observed, or a new object). `tolerance_m` / `tolerance_rel` replace the
+        config's agree tolerance (predicted depth needs a looser, relative one)."""
         if self.tsdf_map is None:
             raise ValueError("visibility needs the stored map as a TsdfMap")
         cfg = self.config
@@ -347,7 +356,9 @@ class Relocaliser:
                 ok &= (hi - lo) <= np.float32(0.1) * d
             both = ok & (r > 0)
             diff = d - r
-            agree += int(np.count_nonzero(both & (np.abs(diff) < cfg.vis_tolerance_m + cfg.vis_tolerance_rel * d)))
+            tol_m = cfg.vis_tolerance_m if tolerance_m is None else tolerance_m
+            tol_rel = cfg.vis_tolerance_rel if tolerance_rel is None else tolerance_rel
+            agree += int(np.count_nonzero(both & (np.abs(diff) < tol_m + tol_rel * d)))
             behind += int(np.count_nonzero(both & (diff > cfg.see_through_m + cfg.see_through_rel * d)))
             both_n += int(np.count_nonzero(both))
         if both_n == 0:
@@ -562,7 +573,8 @@ class RevisitAligner:
 def alignment_record(result: Alignment, session_id: str) -> dict:
     """JSON-able record of an alignment for the map header (see ALIGNMENT_META_KEY):
     session_id, map_T_session (4x4 nested list, metres), fitness, rmse_m, constraint,
-    visible_agree, see_through, visible_overlap, accepted, reason, keyframes, time_s, and
+    visible_agree, see_through, visible_overlap, accepted, reason, keyframes, kind, the visual
+    aligner's inliers / reproj_rmse_px / agreeing_frames / surface_samples, time_s, and
     time_utc (ISO-8601 UTC, when this record was made)."""
     return {
         "session_id": str(session_id),
@@ -576,6 +588,13 @@ def alignment_record(result: Alignment, session_id: str) -> dict:
         "accepted": bool(result.accepted),
         "reason": str(result.reason),
         "keyframes": int(result.keyframes),
+        "kind": str(result.kind),
+        "inliers": int(result.inliers),
+        "reproj_rmse_px": float(result.reproj_rmse_px) if np.isfinite(result.reproj_rmse_px) else None,
+        "agreeing_frames": int(result.agreeing_frames),
+        "surface_samples": int(result.surface_samples),
+        "surface_ratio": float(result.surface_ratio),
+        "surface_consistent": float(result.surface_consistent),
         "time_s": float(result.time_s),
         "time_utc": utc_now(),
     }

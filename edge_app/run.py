@@ -83,7 +83,8 @@ def timing_table(summary: dict) -> str:
 
 def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, store: MapStore,
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
-                hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None) -> dict:
+                hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None,
+                landmarks: bool = True) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
@@ -95,6 +96,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     (streaming modes); a consensus pose is recorded in the map header on save, and a revisit
     whose stored map has one is aligned by it as soon as the session sees it (geometry is
     still tried meanwhile).
+    `landmarks` (streaming modes with a location): triangulate the keyframes' image features
+    into landmarks stored next to the map (`edge_app.visual_reloc`); a revisit is then
+    relocalised from them as well as from geometry, whichever accepts first.
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" when scored)."""
@@ -113,6 +117,12 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             return {}
         t0 = time.perf_counter()
         info = store.save(location, tsdf, meta)
+        if builder is not None and landmarks_ok:
+            from .visual_reloc import Landmarks, VisualConfig
+            new = builder.landmarks.transformed(pipe.map_T_session)
+            keep = stored_lm if (mode == "revisit" and stored_lm is not None) else Landmarks()
+            info["landmarks"] = len(new) + len(keep)
+            info["landmarks_bytes"] = store.save_landmarks(location, keep.merged(new, VisualConfig().max_landmarks))
         # the encoder's copies of the map (tens of MB) are freed now; with the CLI's allocator
         # settings RSS would keep them (measured: +63 MB after the first periodic save)
         release_memory()
@@ -131,6 +141,11 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             decode_ms.append((time.perf_counter() - t0) * 1000)
             yield f
 
+    builder = stored_lm = None
+    landmarks_ok = True       # False: the stored landmarks file is damaged; it is left as it is
+    if landmarks and mode != "offline" and location is not None:
+        from .visual_reloc import LandmarkBuilder
+        builder = LandmarkBuilder()
     t_start = time.perf_counter()
     src = timed(frames)
     if progress is not None:
@@ -155,14 +170,26 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             tsdf, header = store.load(location)
             from .marker import MARKER_META_KEY
             stored_markers = dict((header.get("extra") or {}).get(MARKER_META_KEY) or {})
+            if builder is not None:
+                from .visual_reloc import LandmarkError
+                try:
+                    stored_lm = store.load_landmarks(location)
+                except LandmarkError as e:
+                    landmarks_ok = False
+                    log(f"revisit: {e}: not used, not replaced (visual relocalisation off for this session)")
             if relocalise:
                 from .relocalise import Relocaliser, RevisitAligner
+                from .visual_reloc import FirstAccepted, VisualAligner
                 t0 = time.perf_counter()
-                aligner = RevisitAligner(Relocaliser(tsdf))
-                log(f"revisit: relocalising against {location!r} ({tsdf.num_blocks} blocks; "
-                    f"map features in {time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
+                reloc = Relocaliser(tsdf)
+                visual = (VisualAligner(stored_lm, stored_map=tsdf) if stored_lm is not None and len(stored_lm)
+                          else None)
+                aligner = FirstAccepted(visual, RevisitAligner(reloc))
+                log(f"revisit: relocalising against {location!r} ({tsdf.num_blocks} blocks, "
+                    f"{len(stored_lm) if visual else 'no'} landmarks; map features in "
+                    f"{time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
         pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
-                             stored_markers=stored_markers if relocalise else None)
+                             stored_markers=stored_markers if relocalise else None, landmarks=builder)
         reloc_wall_s = None
         t_save = time.perf_counter()
         extra = {}
@@ -256,8 +283,12 @@ def _reloc_line(pipe: DepthPipeline, wall_s: float) -> str:
         return (f"revisit: aligned by marker {m['marker_id']} ({m['observations']} views, spread "
                 f"{m['spread_m'] * 100:.1f} cm / {m['spread_deg']:.1f} deg) after {wall_s:.1f} s; hints from now on")
     a = pipe.aligner.accepted
+    if pipe.aligned_by == "visual":
+        how = f"landmarks: {a.inliers} inliers in {a.agreeing_frames} keyframes, RMSE {a.reproj_rmse_px:.2f} px"
+    else:
+        how = f"geometry: fitness {a.fitness:.2f}, rmse {a.rmse_m * 100:.2f} cm, agree {a.visible_agree:.2f}"
     return (f"revisit: aligned to the stored map at keyframe {pipe.aligned_at_keyframe} after {wall_s:.1f} s "
-            f"(fitness {a.fitness:.2f}, rmse {a.rmse_m * 100:.2f} cm, agree {a.visible_agree:.2f}); hints from now on")
+            f"({how}); hints from now on")
 
 
 def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:
@@ -269,7 +300,8 @@ def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:
             "compute_s": round(aligner.time_s, 2), "attempts": len(aligner.attempts),
             "map_T_session": None if not ok else np.asarray(pipe.map_T_session).tolist(),
             "last_reason": aligner.attempts[-1].reason if aligner.attempts else "no attempt (too few keyframes)",
-            "gave_up": bool(aligner.gave_up)}
+            "gave_up": bool(aligner.gave_up),
+            "attempt_log": [a.to_dict() for a in aligner.attempts]}
 
 
 def default_sim_dir(seed: int) -> Path:
