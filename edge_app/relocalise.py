@@ -144,6 +144,7 @@ class Alignment:
     surface_samples: int = 0       # visual: session landmarks checked against the map's surfaces
     surface_ratio: float = 0.0     # visual: their median depth / the map's depth there
     surface_consistent: float = 0.0  # visual: fraction within 10 % of that ratio
+    inlier_thickness_m: float = 0.0  # visual: spread of the inlier landmarks off their best plane
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -595,6 +596,7 @@ def alignment_record(result: Alignment, session_id: str) -> dict:
         "surface_samples": int(result.surface_samples),
         "surface_ratio": float(result.surface_ratio),
         "surface_consistent": float(result.surface_consistent),
+        "inlier_thickness_m": float(result.inlier_thickness_m),
         "time_s": float(result.time_s),
         "time_utc": utc_now(),
     }

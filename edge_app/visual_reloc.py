@@ -61,9 +61,9 @@ class VisualConfig:
     """Feature, triangulation and acceptance parameters (pixels at `feature_width_px`)."""
 
     feature_width_px: int = 640          # features on the image resized to this width (VGA)
-    n_features: int = 2000               # ORB keypoints per image
+    n_features: int = 1500               # ORB keypoints per image (2000: 19 ms per keyframe, no better)
     ratio: float = 0.8                   # Lowe ratio test on Hamming distances
-    triangulate_with: int = 2            # previous keyframes each keyframe is triangulated with
+    triangulate_with: int = 1            # previous keyframes each keyframe is triangulated with (2: +50 % time)
     max_triangulation_px: float = 2.0
     min_parallax_deg: float = 1.5
     min_depth_m: float = 0.2
@@ -73,7 +73,12 @@ class VisualConfig:
     pnp_iterations: int = 1000
     min_frame_inliers: int = 10          # a keyframe counts as agreeing with this many inliers
     min_frames: int = 2                  # independent keyframes that must agree
-    min_inliers: int = 30                # joint inliers over the recent keyframes
+    min_inliers: int = 60                # joint inliers over the recent keyframes
+    # the inlier landmarks' spread off their best-fit plane: a repeated texture (tiles,
+    # wallpaper, the synthetic rooms' mirrored textures) supports a wrong transform from one
+    # surface. Measured (bench_visual, 1500 features): right 0.20 m (7-Scenes, 127 inliers);
+    # accepted-looking wrong ones 0.036-0.136 m with 30-167 inliers
+    min_inlier_thickness_m: float = 0.15
     max_rmse_px: float = 2.0             # joint reprojection RMSE of the inliers
     max_frames: int = 10                 # recent keyframes scored together
     give_up_after_keyframes: Optional[int] = 60
@@ -476,8 +481,13 @@ class VisualAligner:
         n_all = int(sum(len(e) for e in res))
         rmse = float(np.sqrt(np.mean(np.concatenate([e[m] for e, m in zip(res, masks)]) ** 2))) if n_in else float("inf")
         agreeing = sum(1 for n in per_frame if n >= cfg.min_frame_inliers)
+        inl_X = np.concatenate([fm.X_n3[m] for fm, m in zip(self.frames, masks)]) if n_in else np.zeros((0, 3))
+        # spread of the supporting landmarks off their best-fit plane (metres): a repeated
+        # texture supports a wrong transform from one surface only
+        thickness = float(np.sqrt(max(np.linalg.eigvalsh(np.cov(inl_X.T))[0], 0.0))) if n_in >= 4 else 0.0
         a = Alignment(False, "", map_T_session=invert_T(session_T_map), fitness=n_in / max(n_all, 1),
-                      kind="visual", inliers=n_in, reproj_rmse_px=rmse, agreeing_frames=agreeing)
+                      kind="visual", inliers=n_in, reproj_rmse_px=rmse, agreeing_frames=agreeing,
+                      inlier_thickness_m=thickness)
         why = []
         if n_in < cfg.min_inliers:
             why.append(f"{n_in} joint inliers < {cfg.min_inliers}")
@@ -485,6 +495,9 @@ class VisualAligner:
             why.append(f"{agreeing} keyframes with {cfg.min_frame_inliers}+ inliers < {cfg.min_frames}")
         if rmse > cfg.max_rmse_px:
             why.append(f"reprojection RMSE {rmse:.2f} px > {cfg.max_rmse_px}")
+        if n_in and thickness < cfg.min_inlier_thickness_m:
+            why.append(f"the supporting landmarks lie on one surface ({thickness * 100:.1f} cm off their plane "
+                       f"< {cfg.min_inlier_thickness_m * 100:.0f} cm: a repeated texture can do that)")
         if not why and self.stored_map is not None:
             n_s, agree, behind, ratio, consistent = self.surface_check(a.map_T_session)
             a.visible_agree, a.see_through, a.surface_samples = agree, behind, n_s
