@@ -66,16 +66,17 @@ def evaluate_revisits(seq, model: DepthModel, split: int = 100, trials: int = 10
         log(f"first visit (frames 0-{split - 1}): {first['predicted']} keyframes, Abs Rel "
             f"{first['metrics']['abs_rel']:.4f}, map {first['tsdf_blocks']} blocks ({time.perf_counter() - t0:.0f} s)")
         base_gen = store.info(LOCATION)["generation"]
-        # each revisit starts from the first visit's map: keep its file and put it back after every run
-        map_file = store.folder(LOCATION) / CURRENT
-        pristine = {p.name: p.read_bytes() for p in (map_file, store.folder(LOCATION) / LANDMARKS_FILE) if p.exists()}
+        # each revisit starts from the first visit's map and landmarks: keep their files and put
+        # them back after every run
+        folder = store.folder(LOCATION)
+        pristine = {p.name: p.read_bytes() for p in (folder / CURRENT, folder / LANDMARKS_FILE) if p.exists()}
 
         def restore():
-            for p in store.folder(LOCATION).iterdir():
+            for p in folder.iterdir():
                 if p.is_file() and p.name not in (*pristine, LOCK):
                     p.unlink()
             for name, data in pristine.items():
-                (store.folder(LOCATION) / name).write_bytes(data)
+                (folder / name).write_bytes(data)
 
         aligned = run_session(revisit_frames, model, "revisit", LOCATION, root / "aligned", store,
                               ground_truth=seq, log=quiet, relocalise=False)

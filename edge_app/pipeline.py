@@ -127,9 +127,9 @@ class DepthPipeline:
         self.stored_markers = stored_markers or {}
         self.aligned_by: Optional[str] = None              # "marker", "visual" or "geometry"
         self.marker_alignment: Optional[dict] = None
-        # optional `visual_reloc.LandmarkBuilder`: each predicted keyframe's features are
-        # triangulated into the session's landmarks (stage "landmarks") and, before an
-        # alignment, handed to the aligner
+        # optional `visual_reloc.LandmarkBuilder`: every keyframe's features are triangulated
+        # into the session's landmarks (stage "landmarks") and, before an alignment, handed
+        # to the aligner
         self.landmarks = landmarks
 
     def process(self, frame: Frame) -> Optional[Keyframe]:

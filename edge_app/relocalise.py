@@ -439,7 +439,24 @@ class Relocaliser:
 
 
 # ---------------------------------------------------------------- session bookkeeping
-class RevisitAligner:
+class AlignerProgress:
+    """What every aligner reports (`RevisitAligner`, `visual_reloc.VisualAligner`): `accepted`
+    (the Alignment once accepted), `gave_up`, and `attempts`, from which `done` and `time_s`."""
+    accepted: Optional[Alignment]
+    gave_up: bool
+    attempts: list
+
+    @property
+    def done(self) -> bool:
+        return self.accepted is not None or self.gave_up
+
+    @property
+    def time_s(self) -> float:
+        """Total wall time spent in attempts (and confirmations) so far."""
+        return float(sum(a.time_s for a in self.attempts))
+
+
+class RevisitAligner(AlignerProgress):
     """Collects a session's keyframes and aligns them to the stored map.
 
     Policy: the first attempt at `first_attempt_keyframes`, then one after every
@@ -468,15 +485,6 @@ class RevisitAligner:
         self.keyframes_seen = 0
         self.gave_up = False
         self._next_at = relocaliser.config.first_attempt_keyframes
-
-    @property
-    def done(self) -> bool:
-        return self.accepted is not None or self.gave_up
-
-    @property
-    def time_s(self) -> float:
-        """Total wall time spent in attempts and confirmations so far."""
-        return float(sum(a.time_s for a in self.attempts))
 
     def _views(self, last: Optional[int] = None) -> list:
         v = list(zip(self.depths, self.Ks, self.poses))
@@ -611,5 +619,5 @@ def merged_alignment_meta(header: Optional[dict], record: dict) -> dict:
     return {ALIGNMENT_META_KEY: old}
 
 
-__all__ = ["RelocConfig", "Alignment", "Relocaliser", "RevisitAligner", "map_cloud", "session_cloud",
-           "alignment_record", "merged_alignment_meta", "alignment_error", "ALIGNMENT_META_KEY"]
+__all__ = ["RelocConfig", "Alignment", "Relocaliser", "RevisitAligner", "AlignerProgress", "map_cloud",
+           "session_cloud", "alignment_record", "merged_alignment_meta", "alignment_error", "ALIGNMENT_META_KEY"]

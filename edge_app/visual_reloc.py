@@ -40,7 +40,7 @@ import numpy as np
 
 from .frame import scale_K
 from .geometry import invert_T
-from .relocalise import Alignment, alignment_error
+from .relocalise import AlignerProgress, Alignment, alignment_error
 
 LANDMARKS_FILE = "landmarks.npz"
 LANDMARKS_FORMAT = "edge-app-landmarks"
@@ -308,7 +308,7 @@ class _FrameMatches:
     sample_z: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
-class VisualAligner:
+class VisualAligner(AlignerProgress):
     """Aligns a session to stored `Landmarks`, keyframe by keyframe (same interface as
     `relocalise.RevisitAligner`: `add_keyframe`, `accepted`, `gave_up`, `attempts`, `time_s`).
     Needs each keyframe's `FrameFeatures` (from the session's `LandmarkBuilder`)."""
@@ -327,14 +327,6 @@ class VisualAligner:
         self.accepted: Optional[Alignment] = None
         self.keyframes_seen = 0
         self.gave_up = False
-
-    @property
-    def done(self) -> bool:
-        return self.accepted is not None or self.gave_up
-
-    @property
-    def time_s(self) -> float:
-        return float(sum(a.time_s for a in self.attempts))
 
     def add_keyframe(self, depth_hw, K_33, session_T_cam) -> None:
         """A predicted keyframe's depth: not used (see `observe`)."""
