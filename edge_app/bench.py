@@ -117,14 +117,16 @@ def write_json(path, obj: dict) -> None:
 
 
 def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=None, threads: int = 2,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, landmarks: bool = True) -> dict:
     """Incremental mode over the whole sequence `repeats` times per model variant (edge int8,
-    edge fp32, and a paper-size model folder when given), frames decoded once beforehand.
+    edge fp32, and a paper-size model folder when given), frames decoded once beforehand;
+    with the landmark stage as `run` has it (`landmarks=False`: without).
     Reports per variant the median over repeats of each stage's median and of the per-keyframe
     total, and the ratios int8/fp32 and edge/paper measured in the same run."""
     from tqdm import tqdm
     from .depth_model import DepthModel
     from .pipeline import DepthPipeline
+    from .visual_reloc import LandmarkBuilder
     frames, t_dec = [], []
     for i in tqdm(range(len(seq)), desc="decode", unit="frame", disable=not progress):
         t0 = time.perf_counter()
@@ -139,7 +141,7 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
         model = DepthModel(d, prec, threads=threads)
         runs = []
         for r in range(repeats if name != "paper-fp32" else 1):
-            pipe = DepthPipeline(model, "incremental")
+            pipe = DepthPipeline(model, "incremental", landmarks=LandmarkBuilder() if landmarks else None)
             for f in tqdm(frames, desc=f"{name} run {r + 1}", unit="frame", disable=not progress):
                 pipe.process(f)
             runs.append(pipe.stats.summary())
@@ -159,7 +161,7 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
 
 def format_bench_pipeline(r: dict) -> str:
     names = list(r["variants"])
-    stages = ["keyframe", "encoder", "hint_render", "predict", "fusion"]
+    stages = ["keyframe", "encoder", "hint_render", "predict", "fusion", "landmarks"]
     head = f"{'stage (median ms)':20s}" + "".join(f"{n:>13s}" for n in names)
     lines = [f"pipeline benchmark: incremental mode on {r['dataset']} ({r['frames']} frames, "
              f"{r['threads']} threads, median over {r['repeats']} runs)", head, "-" * len(head)]
