@@ -97,7 +97,7 @@ def build_samples(seq: TrainSequence, n_sources: int, min_keyframes: int = 2) ->
     return out
 
 
-def _jitter(rng: np.random.Generator, camera: bool = True):
+def _jitter(rng: np.random.Generator, camera: bool = False):
     """One colour jitter for all images of a sample: brightness, contrast, saturation, per-channel
     gain (white balance). `camera`: also, per image, what a real sensor adds and the renderer
     does not: a soft lens / motion blur (half of the images, sigma 0.3-1.2 px at 256x192) and
@@ -132,13 +132,16 @@ class TrainSet(torch.utils.data.Dataset):
     hint_mix: probabilities of (no hint, full-sequence TSDF hint, partial TSDF hint); a sample
     whose sequence has no hints of the drawn kind gets none. augment: colour jitter and random
     horizontal flips (the images, K's cx and the poses are mirrored together, so the geometry
-    stays consistent)."""
+    stays consistent); `camera_augment` adds blur and pixel noise (`_jitter`; off by default:
+    the only run with it, restarted from the shipped model, got worse, see the README)."""
 
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
-                 hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None):
+                 hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None,
+                 camera_augment: bool = False):
         self.seqs = seqs
         self.S = n_sources
         self.augment = augment
+        self.camera_augment = camera_augment
         self.hint_mix = np.asarray(hint_mix, np.float64) / np.sum(hint_mix)
         self.seed = seed
         self.items = samples if samples is not None else [
@@ -166,7 +169,7 @@ class TrainSet(torch.utils.data.Dataset):
             hint_d = np.zeros_like(depth[0])
             hint_c = np.zeros_like(depth[0])
         if self.augment:
-            jit = _jitter(rng)
+            jit = _jitter(rng, camera=self.camera_augment)
             rgb = [jit(x) for x in rgb]
             if rng.random() < 0.5:
                 W = rgb[0].shape[1]

@@ -119,6 +119,8 @@ def main(argv=None) -> int:
                     help="make the hints again from the current network when the hints in use are this many "
                          "steps old (0 = never): a network that has outgrown the one that made its hints "
                          "learns little from them. Idempotent across resumes")
+    ap.add_argument("--camera-augment", action="store_true",
+                    help="also blur and pixel noise (models.data._jitter); experimental, off by default")
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-samples", type=int, default=160)
     ap.add_argument("--log-every", type=int, default=25)
@@ -161,7 +163,7 @@ def main(argv=None) -> int:
         train_seqs.append(load_sequence(p, cfg.image_wh))
         log(f"extra: {p} ({len(train_seqs[-1])} frames)")
     val_seqs = load_split(a.data, "val", cfg.image_wh, log)
-    train = TrainSet(train_seqs, cfg.sources, augment=True, seed=a.seed)
+    train = TrainSet(train_seqs, cfg.sources, augment=True, seed=a.seed, camera_augment=a.camera_augment)
     val_all = TrainSet(val_seqs, cfg.sources, augment=False)
     pick = np.linspace(0, len(val_all) - 1, min(a.val_samples, len(val_all))).astype(int)
     val = TrainSet(val_seqs, cfg.sources, augment=False, samples=[val_all.items[i] for i in pick])

@@ -153,3 +153,25 @@ def test_hint_refresh_makes_new_hints_from_the_current_network(synth_root, tmp_p
     assert main(args + ["--steps", "5"]) == 0
     assert torch.load(out / "last.pt", weights_only=False)["state"]["hints"] == 3
     assert "hints refreshed" in (out / "train.log").read_text()
+
+
+def test_camera_augmentation_blurs_adds_noise_and_is_reproducible():
+    """`_jitter(camera=True)`: the same generator seed gives the same images (a resumed run sees
+    the same samples); it softens edges on the images it blurs and adds noise on flat ones."""
+    from models.data import _jitter
+    edge = np.zeros((192, 256, 3), np.uint8)
+    edge[:, 128:] = 200
+    flat = np.full((192, 256, 3), 120, np.uint8)
+    a = [_jitter(np.random.default_rng([5, k]), camera=True)(edge) for k in range(20)]
+    b = [_jitter(np.random.default_rng([5, k]), camera=True)(edge) for k in range(20)]
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    # a blurred step brightens the dark column next to the edge (row means: the noise averages
+    # out); the colour jitter alone leaves it as dark as a column far from the edge
+    def softened(x):
+        cols = x[..., 0].astype(float).mean(0)
+        return cols[127] - cols[110] > 3
+    plain = [_jitter(np.random.default_rng([5, k]))(edge) for k in range(20)]
+    assert 3 <= sum(map(softened, a)) <= 17 and not any(map(softened, plain))
+    noisy = [_jitter(np.random.default_rng([6, k]), camera=True)(flat)[..., 0].std() for k in range(20)]
+    plain = [_jitter(np.random.default_rng([6, k]))(flat)[..., 0].std() for k in range(20)]
+    assert max(noisy) > 0.5 and max(plain) == 0
