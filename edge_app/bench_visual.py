@@ -65,13 +65,11 @@ def revisit_case(name: str, first_frames, revisit_frames, model, root: Path, log
         cands.append({"keyframes": v["keyframes"], "inliers": v["inliers"], "agreeing_frames": v["agreeing_frames"],
                       "agree": round(v["visible_agree"], 3), "behind": round(v["see_through"], 3),
                       "samples": v["surface_samples"], "ratio": round(v["surface_ratio"], 3),
-                      "consistent": round(v["surface_consistent"], 3),
                       "thickness_m": round(v["inlier_thickness_m"], 3), "accepted": v["accepted"],
                       "error_cm": round(100 * e_m, 1), "error_deg": round(e_deg, 2),
                       "correct": bool(e_m <= MAX_T_ERR_M and e_deg <= MAX_R_ERR_DEG)})
     row = {"case": name, "accepted": rel["accepted"], "method": rel["method"],
-           "wall_s_to_accept": rel["wall_s_to_accept"], "wall_s": round(wall, 1), "candidates": cands,
-           "abs_rel": None}
+           "wall_s_to_accept": rel["wall_s_to_accept"], "wall_s": round(wall, 1), "candidates": cands}
     if rel["accepted"]:
         e_m, e_deg = alignment_error(np.asarray(rel["map_T_session"]), np.linalg.inv(S), centres)
         row.update(error_cm=round(100 * e_m, 1), error_deg=round(e_deg, 2),
@@ -80,7 +78,7 @@ def revisit_case(name: str, first_frames, revisit_frames, model, root: Path, log
                        f"/ {row['error_deg']} deg ({'right' if row['correct'] else 'WRONG'})" if rel["accepted"]
                        else f"refused ({rel['last_reason'][:100]})")
         + "; candidates: " + ", ".join(f"agree {c['agree']:.2f} behind {c['behind']:.2f} ratio {c['ratio']:.2f} "
-                                       f"consistent {c['consistent']:.2f} thick {c['thickness_m']:.3f} n {c['samples']} "
+                                       f"thick {c['thickness_m']:.3f} n {c['samples']} "
                                        f"{'ok' if c['correct'] else 'wrong'}" for c in cands))
     return row
 

@@ -143,7 +143,6 @@ class Alignment:
     agreeing_frames: int = 0       # visual: keyframes with enough inliers of their own
     surface_samples: int = 0       # visual: session landmarks checked against the map's surfaces
     surface_ratio: float = 0.0     # visual: their median depth / the map's depth there
-    surface_consistent: float = 0.0  # visual: fraction within 10 % of that ratio
     inlier_thickness_m: float = 0.0  # visual: spread of the inlier landmarks off their best plane
 
     def to_dict(self) -> dict:
@@ -324,8 +323,7 @@ class Relocaliser:
             constraint = float(np.linalg.eigvalsh(np.asarray(info))[0] / n_in)
         return float(ev.fitness), (float(ev.inlier_rmse) if n_in else float("inf")), constraint
 
-    def visibility(self, views, map_T_session: np.ndarray, tolerance_m: Optional[float] = None,
-                   tolerance_rel: Optional[float] = None) -> tuple[float, float, float]:
+    def visibility(self, views, map_T_session: np.ndarray) -> tuple[float, float, float]:
         """(agree, see_through, overlap) of session views [(depth_hw metres, K_33,
         session_T_cam)] against the stored map rendered at map_T_session @ session_T_cam.
         Over the pixels where both have depth (away from depth edges, where a sub-pixel
@@ -333,8 +331,7 @@ class Relocaliser:
         d_s > d_map + 15 cm + 5 % (the session sees well behind a surface the map holds;
         the wide margin keeps real sensor noise out of it), as fractions of those pixels;
         overlap = those pixels / session depth pixels. d_s < d_map is no evidence (space the
-        map never observed, or a new object). `tolerance_m` / `tolerance_rel` replace the
-        config's agree tolerance (predicted depth needs a looser, relative one)."""
+        map never observed, or a new object)."""
         if self.tsdf_map is None:
             raise ValueError("visibility needs the stored map as a TsdfMap")
         cfg = self.config
@@ -357,9 +354,7 @@ class Relocaliser:
                 ok &= (hi - lo) <= np.float32(0.1) * d
             both = ok & (r > 0)
             diff = d - r
-            tol_m = cfg.vis_tolerance_m if tolerance_m is None else tolerance_m
-            tol_rel = cfg.vis_tolerance_rel if tolerance_rel is None else tolerance_rel
-            agree += int(np.count_nonzero(both & (np.abs(diff) < tol_m + tol_rel * d)))
+            agree += int(np.count_nonzero(both & (np.abs(diff) < cfg.vis_tolerance_m + cfg.vis_tolerance_rel * d)))
             behind += int(np.count_nonzero(both & (diff > cfg.see_through_m + cfg.see_through_rel * d)))
             both_n += int(np.count_nonzero(both))
         if both_n == 0:
@@ -603,7 +598,6 @@ def alignment_record(result: Alignment, session_id: str) -> dict:
         "agreeing_frames": int(result.agreeing_frames),
         "surface_samples": int(result.surface_samples),
         "surface_ratio": float(result.surface_ratio),
-        "surface_consistent": float(result.surface_consistent),
         "inlier_thickness_m": float(result.inlier_thickness_m),
         "time_s": float(result.time_s),
         "time_utc": utc_now(),

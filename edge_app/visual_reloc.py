@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from .frame import scale_K
-from .geometry import invert_T
+from .geometry import invert_T, transform_points
 from .relocalise import AlignerProgress, Alignment, alignment_error
 
 LANDMARKS_FILE = "landmarks.npz"
@@ -90,7 +90,9 @@ class VisualConfig:
     # median landmark-depth / map-depth ratio. Measured (`python -m edge_app.bench_visual`,
     # shipped step-3978 model): right transforms 1.01 (synthetic) and 1.22 (7-Scenes), wrong
     # ones 0.55 and 0.73 (85 cm / 15 deg and 127 cm / 15 deg off); a window of 0.8-1.3 keeps
-    # both right ones, with margins of only 0.07-0.08 (see the README). Absolute agreement
+    # both right ones, with margins of only 0.07-0.08 (see the README). It is not enough on its
+    # own: a later candidate of the 85 cm one reached 0.84, which min_inlier_thickness_m
+    # refuses. Absolute agreement
     # (5 cm + 3 %) did not separate (right 0.18 on 7-Scenes, wrong 0.03-0.04), nor did the
     # predicted depth of the session itself (wrong transforms agreed up to 0.73).
     verify_size_wh: tuple = (320, 240)   # render size of the check
@@ -144,7 +146,7 @@ def match(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
 
 def project(K_33: np.ndarray, cam_T_world: np.ndarray, pts_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (N, 2) and camera depths (N,) of world points."""
-    pc = pts_n3 @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    pc = transform_points(cam_T_world, pts_n3)
     z = pc[:, 2]
     uv = pc @ np.asarray(K_33).T
     return uv[:, :2] / np.where(np.abs(uv[:, 2:]) > 1e-9, uv[:, 2:], 1e-9), z
@@ -162,8 +164,8 @@ class Landmarks:
         return len(self.points_n3)
 
     def transformed(self, map_T_session: np.ndarray) -> "Landmarks":
-        T = np.asarray(map_T_session, np.float64)
-        return Landmarks((self.points_n3 @ T[:3, :3].T + T[:3, 3]).astype(np.float32), self.desc_n32)
+        pts = transform_points(np.asarray(map_T_session, np.float64), self.points_n3.astype(np.float64))
+        return Landmarks(pts.astype(np.float32), self.desc_n32)
 
     def merged(self, newer: "Landmarks", max_n: int) -> "Landmarks":
         """These and `newer` (same frame); beyond `max_n` the oldest are dropped."""
@@ -239,7 +241,6 @@ class LandmarkBuilder:
         self.recent: list[FrameFeatures] = []
         self._pts: list[np.ndarray] = []
         self._desc: list[np.ndarray] = []
-        self.keyframes = 0
 
     @property
     def landmarks(self) -> Landmarks:
@@ -260,7 +261,6 @@ class LandmarkBuilder:
         if uv:
             f.sample_uv_n2, f.sample_z_n = np.concatenate(uv), np.concatenate(z)
         self.recent = (self.recent + [f])[-self.config.triangulate_with:]
-        self.keyframes += 1
         return f
 
     def _triangulate(self, a: FrameFeatures, b: FrameFeatures) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -332,12 +332,12 @@ class VisualAligner(AlignerProgress):
         """A predicted keyframe's depth: not used (see `observe`)."""
         return None
 
-    def surface_check(self, map_T_session: np.ndarray) -> tuple[int, float, float, float, float]:
-        """(samples, agree, behind, ratio, consistent) of the recent keyframes' own landmark
-        depths z against the stored map's depth d rendered at map_T_session: samples =
-        landmarks where the map has a surface; agree / behind = fractions of those (see
-        VisualConfig); ratio = median z / d; consistent = fraction within 10 % of that median
-        ratio (a map fused from predicted depth can be off in scale, not in shape)."""
+    def surface_check(self, map_T_session: np.ndarray) -> tuple[int, float, float, float]:
+        """(samples, agree, behind, ratio) of the recent keyframes' own landmark depths z
+        against the stored map's depth d rendered at map_T_session: samples = landmarks where
+        the map has a surface; agree / behind = fractions of those (diagnostics, see
+        VisualConfig); ratio = median z / d, the test (a map fused from predicted depth can be
+        off in scale, not in shape)."""
         cfg = self.config
         n = agree = behind = 0
         log_ratio = []
@@ -358,9 +358,8 @@ class VisualAligner(AlignerProgress):
             behind += int(np.count_nonzero(has & (z > d + cfg.verify_behind_m + cfg.verify_behind_rel * z)))
             log_ratio.append(np.log(z[has] / d[has]))
         lr = np.concatenate(log_ratio) if log_ratio else np.zeros(0)
-        med = float(np.median(lr)) if len(lr) else 0.0
-        consistent = float(np.mean(np.abs(lr - med) < np.log(1.1))) if len(lr) else 0.0
-        return n, agree / max(n, 1), behind / max(n, 1), float(np.exp(med)), consistent
+        ratio = float(np.exp(np.median(lr))) if len(lr) else 0.0
+        return n, agree / max(n, 1), behind / max(n, 1), ratio
 
     def observe(self, features: FrameFeatures) -> Optional[Alignment]:
         """One keyframe's features (every keyframe, predicted or not). Returns this keyframe's
@@ -407,15 +406,13 @@ class VisualAligner(AlignerProgress):
         cam_T_map[:3, 3] = tvec.ravel()
         return invert_T(cam_T_map) @ invert_T(fm.session_T_cam)
 
-    def _residuals(self, session_T_map: np.ndarray, frames, masks=None) -> list[np.ndarray]:
+    def _residuals(self, session_T_map: np.ndarray, frames) -> list[np.ndarray]:
         """Per frame: reprojection error (px) of each match; inf behind the camera."""
         out = []
-        for k, fm in enumerate(frames):
-            X = fm.X_n3 if masks is None else fm.X_n3[masks[k]]
-            uv = fm.uv_n2 if masks is None else fm.uv_n2[masks[k]]
+        for fm in frames:
             cam_T_map = invert_T(fm.session_T_cam) @ session_T_map
-            p, z = project(fm.K_33, cam_T_map, X)
-            e = np.linalg.norm(p - uv, axis=1)
+            p, z = project(fm.K_33, cam_T_map, fm.X_n3)
+            e = np.linalg.norm(p - fm.uv_n2, axis=1)
             out.append(np.where(z > 0.05, e, np.inf))
         return out
 
@@ -491,9 +488,8 @@ class VisualAligner(AlignerProgress):
             why.append(f"the supporting landmarks lie on one surface ({thickness * 100:.1f} cm off their plane "
                        f"< {cfg.min_inlier_thickness_m * 100:.0f} cm: a repeated texture can do that)")
         if not why and self.stored_map is not None:
-            n_s, agree, behind, ratio, consistent = self.surface_check(a.map_T_session)
-            a.visible_agree, a.see_through, a.surface_samples = agree, behind, n_s
-            a.surface_ratio, a.surface_consistent = ratio, consistent
+            n_s, agree, behind, ratio = self.surface_check(a.map_T_session)
+            a.visible_agree, a.see_through, a.surface_samples, a.surface_ratio = agree, behind, n_s, ratio
             if n_s < cfg.verify_min_samples:
                 why.append(f"only {n_s} of the session's landmarks fall on the map's surfaces "
                            f"(need {cfg.verify_min_samples} to check the map's shape)")

@@ -36,7 +36,7 @@ from onnx import numpy_helper
 
 from .export import PREDICT_INPUTS, _Predict, example_inputs, export
 from .losses import log_l1
-from .network import CONFIGS, DoubleTake
+from .network import CONFIGS, DoubleTake, plane_depths
 
 UNEXPORTED = ("heads.0.", "heads.1.", "heads.2.")
 
@@ -117,7 +117,6 @@ def _match_mlp_first_layer(net: DoubleTake, model: onnx.ModelProto, inits: dict)
     Wcf, Wcr, Wf, Wsc, Wr, Wp = mats
     bias, depth_term = adds[0].reshape(-1), adds[1].reshape(-1, D)            # (k,), (k, D)
     k = Wcf.shape[0]
-    from .network import plane_depths
     depths = plane_depths(cfg).numpy()
     wd = (depth_term / depths[None]).mean(1)
     if np.abs(wd[:, None] * depths[None] - depth_term).max() > 1e-4 * max(1.0, np.abs(depth_term).max()):
@@ -132,16 +131,16 @@ def _match_mlp_first_layer(net: DoubleTake, model: onnx.ModelProto, inits: dict)
         first.bias.copy_(torch.from_numpy(bias))
 
 
-def load_from_onnx(net: DoubleTake, model_dir: Path, precision: str = "fp32") -> list[str]:
+def load_from_onnx(net: DoubleTake, model_dir: Path) -> list[str]:
     """Fill `net` from `model_dir/{encoder,predict}.fp32.onnx`; BatchNorms become identities.
     Returns the parameter names the graphs do not hold (the coarse heads)."""
     model_dir = Path(model_dir)
     norms = _following_norm(net)
-    enc_convs, enc_inits, _ = _graph_convs(model_dir / f"encoder.{precision}.onnx")
+    enc_convs, enc_inits, _ = _graph_convs(model_dir / "encoder.fp32.onnx")
     W, H = net.cfg.image_wh
     order = _conv_call_order(net.matching, lambda: net.matching.eval()(torch.zeros(1, 3, H, W)))
     _load_convs(order, enc_convs, enc_inits, norms, "encoder graph")
-    pred_convs, pred_inits, pred_model = _graph_convs(model_dir / f"predict.{precision}.onnx")
+    pred_convs, pred_inits, pred_model = _graph_convs(model_dir / "predict.fp32.onnx")
     ex = example_inputs(net)
     wrapped = _Predict(net).eval()
     order = _conv_call_order(wrapped, lambda: wrapped(*(ex[k] for k in PREDICT_INPUTS)))

@@ -166,12 +166,12 @@ def test_surface_check_sees_a_wrong_transform_through_the_maps_shape(kitchen, se
     for f in _keyframes(kitchen["revisit"])[:2]:
         al.observe(b.add_keyframe(f.rgb_hw3, f.K_33, f.world_T_cam))
     assert al.accepted is not None, al.attempts[-1].reason
-    n, agree, behind, ratio, consistent = al.surface_check(np.eye(4))
+    n, agree, behind, ratio = al.surface_check(np.eye(4))
     assert n >= 50 and 0.93 < ratio < 1.1 and agree > 0.3, (n, agree, behind, ratio)
     wrong = np.eye(4)
     wrong[:3, :3] = rotation_about(np.array([0, 1.0, 0]), np.radians(10))
     wrong[:3, 3] = kitchen["revisit"][0].world_T_cam[:3, 2] * 0.6       # 60 cm along the first view
-    n_w, agree_w, _, ratio_w, _ = al.surface_check(wrong)
+    n_w, agree_w, _, ratio_w = al.surface_check(wrong)
     lo, hi = VisualConfig().verify_ratio_range
     assert agree_w < agree / 2 and not lo <= ratio_w <= hi, (agree_w, ratio_w)
 
