@@ -54,6 +54,16 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
             t_ren.append(time.perf_counter() - t0)
         passes.append((t_int, t_ren))
     (cold_int, cold_ren), (t_int, t_ren) = passes
+    # the baseline: culling + Open3D's ray cast alone, interleaved with the full render frame
+    # by frame so that both see the same machine load
+    t_cast, t_ren2 = [], []
+    for d, K, T in tqdm(frames, desc="ray cast alone vs render", unit="frame", disable=not progress):
+        t0 = time.perf_counter()
+        m.ray_cast_depth(K, T, size_wh)
+        t1 = time.perf_counter()
+        m.render(K, T, size_wh, min_confidence=0.025)
+        t_cast.append(t1 - t0)
+        t_ren2.append(time.perf_counter() - t1)
     t_small = []
     for d, K, T in tqdm(frames, desc=f"render {hint_wh[0]}x{hint_wh[1]}", unit="frame", disable=not progress):
         Ks = scale_K(K, size_wh, hint_wh)
@@ -86,6 +96,8 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
         "voxel_size_m": m.config.voxel_size_m, "blocks": m.num_blocks, "mesh_triangles": len(mesh.triangles),
         "integrate": _stats_ms(t_int), "render_with_confidence": _stats_ms(t_ren),
         "render_with_confidence_at_hint_size": {**_stats_ms(t_small), "size_wh": list(hint_wh)},
+        "open3d_ray_cast_alone": _stats_ms(t_cast),
+        "render_vs_ray_cast_alone": round(float(np.median(t_ren2) / np.median(t_cast)), 3),
         "cold_first_pass": {"integrate": _stats_ms(cold_int), "render_with_confidence": _stats_ms(cold_ren)},
         "mesh_extraction": _stats_ms(t_mesh), "save": _stats_ms(t_save), "load": _stats_ms(t_load),
         "load_and_first_render": _stats_ms(t_first), "map_file_bytes": int(map_bytes),
@@ -97,6 +109,7 @@ def format_bench_map(r: dict) -> str:
     rows = [("integrate", r["integrate"]), ("hint render + confidence", r["render_with_confidence"]),
             (f"  same at {r['render_with_confidence_at_hint_size']['size_wh'][0]}x"
              f"{r['render_with_confidence_at_hint_size']['size_wh'][1]}", r["render_with_confidence_at_hint_size"]),
+            ("  baseline: ray cast alone", r["open3d_ray_cast_alone"]),
             ("mesh extraction", r["mesh_extraction"]), ("save map file", r["save"]),
             ("load map file", r["load"]), ("load + first render", r["load_and_first_render"])]
     out = [f"map benchmark: {r['dataset']} ({r['frames']} frames at {r['size_wh'][0]}x{r['size_wh'][1]}, "
@@ -106,6 +119,8 @@ def format_bench_map(r: dict) -> str:
     cold = r["cold_first_pass"]
     out.append(f"(first pass in a fresh process: integrate {cold['integrate']['median_ms']:.2f} ms, "
                f"render {cold['render_with_confidence']['median_ms']:.2f} ms median)")
+    out.append(f"render + confidence / culled Open3D ray cast alone (interleaved): "
+               f"{r['render_vs_ray_cast_alone']:.3f}")
     out.append(f"map file {r['map_file_bytes'] / 1e6:.2f} MB vs Open3D npz {r['open3d_npz_bytes'] / 1e6:.2f} MB "
                f"(ratio {r['size_ratio_vs_open3d_npz']:.3f})")
     return "\n".join(out)

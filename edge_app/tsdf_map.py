@@ -31,6 +31,7 @@ from .geometry import invert_T
 _CPU = o3c.Device("CPU:0")
 BLOCK_NEAR_M = 0.05  # blocks closer to the camera plane than this are not ray cast
 RANGE_MAP_DOWN = 8   # Open3D ray-cast range map: 1 pixel per 8x8 image pixels
+LOOKUP_MAX_CELLS = 1 << 22  # dense block lookup table up to 16 MB (e.g. 33 x 33 x 4 m of 16 cm blocks)
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,7 @@ class TsdfMap:
         self.frames_integrated = 0
         self._fragment_capacity = 0  # what Open3D's ray-cast fragment buffer is known to hold
         self._keys_cache: Optional[tuple[np.ndarray, np.ndarray]] = None  # reset when blocks are added
+        self._lookup_cache: Optional[tuple] = None                            # likewise
         self._rays_cache: dict = {}   # (K, size) -> camera-frame pixel rays with z = 1
 
     # ------------------------------------------------------------------ state
@@ -119,6 +121,27 @@ class TsdfMap:
             keys = hm.key_tensor().numpy()[buf].astype(np.int32)
             self._keys_cache = (keys, buf)
         return self._keys_cache
+
+    def _block_lookup(self) -> Optional[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(origin 3 int32, dims 3 int32, table) with table[((kx-ox)·dy + ky-oy)·dz + kz-oz] the
+        buffer index of block k (int32, -1 = none) over the allocated blocks' bounding box; None
+        when that box exceeds `LOOKUP_MAX_CELLS`. Why: a per-pixel weight lookup through this
+        table is plain numpy indexing, ~2 ms cheaper per 256x192 render than Open3D's hash map
+        `find` (which also needs the keys copied into a tensor). Cached until a block is added."""
+        if self._lookup_cache is None:
+            keys, buf = self.block_keys_and_indices()
+            if len(keys) == 0:
+                return None
+            origin = keys.min(0)
+            dims = keys.max(0) - origin + 1
+            if int(np.prod(dims.astype(np.int64))) > LOOKUP_MAX_CELLS:
+                self._lookup_cache = (None,)
+            else:
+                table = np.full(int(np.prod(dims)), -1, np.int32)
+                k = keys - origin
+                table[(k[:, 0] * dims[1] + k[:, 1]) * dims[2] + k[:, 2]] = buf
+                self._lookup_cache = (origin.astype(np.int32), dims.astype(np.int32), table)
+        return None if self._lookup_cache[0] is None else self._lookup_cache
 
     def to_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keys N,3 int32, tsdf N,res³ float32, weight N,res³ float32), sorted by key."""
@@ -158,7 +181,7 @@ class TsdfMap:
             release_memory()
         new_buf = new_buf.numpy().astype(np.int64)[new_mask.numpy().astype(bool)]
         if len(new_buf):
-            self._keys_cache = None
+            self._keys_cache = self._lookup_cache = None
             tsdf, weight = self._views()
             tsdf[new_buf] = 0
             weight[new_buf] = 0
@@ -278,12 +301,37 @@ class TsdfMap:
         surfaces, so it is often wrong by tens of percent (on 7-Scenes half of the render's
         error sat in 1 % of the pixels, at silhouettes). 0 keeps the paper's renderer."""
         w, h = size_wh
+        depth = self.ray_cast_depth(K_33, world_T_cam, size_wh, depth_max_m)
+        hit = (depth > 0) & np.isfinite(depth)
+        depth = np.where(hit, depth, np.float32(0))
+        # confidence: the weight of the voxel nearest to each back-projected pixel (a lookup per
+        # pixel is 3 ms cheaper here than Open3D's trilinear index/ratio outputs); all pixels are
+        # looked up, misses (at the camera centre) zeroed after: cheaper than selecting the hits
+        pts_world = cv2.transform((self._rays(K_33, size_wh) * depth.reshape(-1, 1))[:, None, :],
+                                  np.asarray(world_T_cam, np.float64)[:3]).reshape(-1, 3)
+        conf = np.where(hit, self.sample_weight(pts_world).reshape(h, w), np.float32(0))
+        drop = conf < min_confidence if min_confidence > 0 else np.zeros_like(hit)
+        if silhouette_band_px > 0:
+            k = np.ones((2 * silhouette_band_px + 1,) * 2, np.uint8)
+            hi = cv2.dilate(depth, k)
+            lo = cv2.erode(np.where(hit, depth, np.float32(1e4)), k)
+            drop |= (hi - lo) > np.float32(silhouette_rel) * depth
+        depth[drop] = 0
+        conf[drop] = 0
+        return depth, conf
+
+    def ray_cast_depth(self, K_33: np.ndarray, world_T_cam: np.ndarray, size_wh: tuple[int, int],
+                       depth_max_m: float = 10.0) -> np.ndarray:
+        """Open3D's ray-cast depth over the culled blocks (float32 metres, (h, w), 0 or non-finite
+        where nothing), without confidence: `render` before its own per-pixel work, timed by
+        `bench map` as the baseline `render` is compared with."""
+        w, h = size_wh
         if self.num_blocks == 0:
-            return np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+            return np.zeros((h, w), np.float32)
         cam_T_world = invert_T(np.asarray(world_T_cam, dtype=np.float64))
         blocks, fragments = self._frustum_blocks(K_33, cam_T_world, size_wh, depth_max_m)
         if len(blocks) == 0:
-            return np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+            return np.zeros((h, w), np.float32)
 
         def cast(keys_m3: np.ndarray, attrs: list[str]):
             return self.vbg.ray_cast(
@@ -306,25 +354,7 @@ class TsdfMap:
             finally:
                 o3d.utility.set_verbosity_level(level)
             self._fragment_capacity = 3 * fragments
-        depth = cast(blocks, ["depth"])["depth"].numpy().reshape(h, w).astype(np.float32)
-        hit = (depth > 0) & np.isfinite(depth)
-        depth[~hit] = 0
-        # confidence: the weight of the voxel nearest to each back-projected hit (a hash lookup
-        # per hit is 3 ms cheaper here than Open3D's trilinear index/ratio outputs)
-        conf = np.zeros((h, w), np.float32)
-        rays = self._rays(K_33, size_wh)[hit.reshape(-1)]
-        pts_world = cv2.transform((rays * depth[hit][:, None])[:, None, :],
-                                  np.asarray(world_T_cam, np.float64)[:3]).reshape(-1, 3)
-        conf[hit] = self.sample_weight(pts_world)
-        drop = conf < min_confidence if min_confidence > 0 else np.zeros_like(hit)
-        if silhouette_band_px > 0:
-            k = np.ones((2 * silhouette_band_px + 1,) * 2, np.uint8)
-            hi = cv2.dilate(depth, k)
-            lo = cv2.erode(np.where(hit, depth, np.float32(1e4)), k)
-            drop |= (hi - lo) > np.float32(silhouette_rel) * depth
-        depth[drop] = 0
-        conf[drop] = 0
-        return depth, conf
+        return cast(blocks, ["depth"])["depth"].numpy().reshape(h, w)
 
     def _rays(self, K_33: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
         """Camera-frame ray (x/z, y/z, 1) of every pixel centre, (h·w, 3) float32, cached per
@@ -351,22 +381,25 @@ class TsdfMap:
         cfg = self.config
         keys, _ = self.block_keys_and_indices()
         bs = cfg.block_resolution * cfg.voxel_size_m
-        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64) * bs
         R, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
-        base = keys.astype(np.float64) * bs @ R.T + t                       # B,3 (small: plain matmul is fine)
-        pts = base[:, None, :] + (corners @ R.T)[None]                      # B,8,3
-        z = pts[..., 2]
-        front = (z.min(1) > BLOCK_NEAR_M) & (z.min(1) < depth_max_m)
-        zc = np.maximum(z, BLOCK_NEAR_M)
-        u = pts[..., 0] / zc * K_33[0, 0] + K_33[0, 2]
-        v = pts[..., 1] / zc * K_33[1, 1] + K_33[1, 2]
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64) * bs @ R.T
+        base = keys @ (R.T * bs) + t                                        # B,3 block origins, camera frame
+        z_near = base[:, 2] + corners[:, 2].min()                           # exact nearest-corner depth
+        front = np.flatnonzero((z_near > BLOCK_NEAR_M) & (z_near < depth_max_m))
+        base = base[front]
+        # corners as (8, B): the min/max over the 8 corners then run along contiguous rows
+        x = corners[:, 0:1] + base[:, 0]
+        y = corners[:, 1:2] + base[:, 1]
+        zi = 1.0 / (corners[:, 2:3] + base[:, 2])                         # > 0: all corners beyond BLOCK_NEAR_M
+        u = x * zi * K_33[0, 0] + K_33[0, 2]
+        v = y * zi * K_33[1, 1] + K_33[1, 2]
+        u_lo, u_hi, v_lo, v_hi = u.min(0), u.max(0), v.min(0), v.max(0)
         w, h = size_wh
-        inside = (u.max(1) >= 0) & (u.min(1) < w) & (v.max(1) >= 0) & (v.min(1) < h)
-        keep = front & inside
-        span_u = (np.clip(u.max(1), 0, w) - np.clip(u.min(1), 0, w))[keep] / RANGE_MAP_DOWN
-        span_v = (np.clip(v.max(1), 0, h) - np.clip(v.min(1), 0, h))[keep] / RANGE_MAP_DOWN
+        inside = (u_hi >= 0) & (u_lo < w) & (v_hi >= 0) & (v_lo < h)
+        span_u = (np.clip(u_hi, 0, w) - np.clip(u_lo, 0, w))[inside] / RANGE_MAP_DOWN
+        span_v = (np.clip(v_hi, 0, h) - np.clip(v_lo, 0, h))[inside] / RANGE_MAP_DOWN
         fragments = int((np.ceil((span_u + 2) / 16) * np.ceil((span_v + 2) / 16)).sum())
-        return np.ascontiguousarray(keys[keep], dtype=np.int32), fragments
+        return np.ascontiguousarray(keys[front[inside]], dtype=np.int32), fragments
 
     # ------------------------------------------------------------------ surfaces
     def extract_mesh(self, weight_threshold: float = 1e-6, colour_by_confidence: bool = False
@@ -389,21 +422,29 @@ class TsdfMap:
         """Nearest-voxel weight (0..1) at world points; 0 where no block is allocated."""
         cfg = self.config
         res = cfg.block_resolution
-        if len(pts_world_n3) == 0:
-            return np.zeros(0, np.float32)
+        if len(pts_world_n3) == 0 or self.num_blocks == 0:
+            return np.zeros(len(pts_world_n3), np.float32)
         vox = np.rint(np.asarray(pts_world_n3, np.float32) * np.float32(1 / cfg.voxel_size_m)
                       - np.float32(cfg.sample_offset_vox)).astype(np.int32)
-        keys = np.floor_divide(vox, np.int32(res))
-        local = vox - keys * np.int32(res)
-        hm = self.vbg.hashmap()
-        buf, found = hm.find(o3c.Tensor(keys))
-        buf = buf.numpy().astype(np.int64)
-        found = found.numpy().astype(bool)
-        flat = local[:, 0] + local[:, 1] * res + local[:, 2] * res * res
+        shift = res.bit_length() - 1                     # res is 4, 8 or 16: floor division by a shift
+        keys = vox >> shift
+        local = vox & np.int32(res - 1)
+        flat = local[:, 0] + (local[:, 1] << shift) + (local[:, 2] << (2 * shift))
+        lookup = self._block_lookup()
+        if lookup is not None:
+            origin, dims, table = lookup
+            kx, ky, kz = (keys[:, i] - origin[i] for i in range(3))
+            inside = ((kx >= 0) & (kx < dims[0]) & (ky >= 0) & (ky < dims[1])
+                      & (kz >= 0) & (kz < dims[2]))
+            buf = table.take(np.where(inside, (kx * dims[1] + ky) * dims[2] + kz, 0))
+            found = inside & (buf >= 0)
+        else:
+            b, f = self.vbg.hashmap().find(o3c.Tensor(np.ascontiguousarray(keys)))
+            buf = b.numpy().astype(np.int32)
+            found = f.numpy().astype(bool)
         _, weight = self._views()
-        out = np.zeros(len(vox), np.float32)
-        out[found] = weight[buf[found], flat[found]]
-        return out
+        idx = np.where(found, buf.astype(np.int64) * (res ** 3) + flat, 0)
+        return np.where(found, weight.reshape(-1).take(idx), np.float32(0))
 
     def sample_points(self, n_points: int = 200_000, seed: int = 0) -> o3d.geometry.PointCloud:
         """Points sampled uniformly on the extracted surface (for mesh metrics)."""

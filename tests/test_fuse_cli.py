@@ -87,9 +87,10 @@ def test_bench_map_prints_and_writes_json(room_seq, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["frames"] == 32 and r["blocks"] > 0
     for k in ("integrate", "render_with_confidence", "render_with_confidence_at_hint_size", "mesh_extraction",
-              "save", "load", "load_and_first_render"):
+              "save", "load", "load_and_first_render", "open3d_ray_cast_alone"):
         assert r[k]["median_ms"] > 0 and r[k]["p95_ms"] >= r[k]["median_ms"]
     assert 0 < r["size_ratio_vs_open3d_npz"] < 0.125
+    assert r["render_vs_ray_cast_alone"] > 0 and "ray cast alone" in text
 
 
 def test_allocator_tuning_applies_on_glibc():

@@ -275,3 +275,21 @@ def test_fuse_and_render_real_7scenes(seven_scenes_path):
         out[band] = (np.mean(rels), np.mean(cover))
     assert out[0][0] < 0.02 and out[0][1] > 0.95
     assert out[2][0] <= 0.01 and out[2][1] > 0.85
+
+
+def test_weight_lookup_table_agrees_with_the_hash_map(room_map, monkeypatch):
+    """`sample_weight` reads block indices from a dense table over the map's bounding box; past
+    `LOOKUP_MAX_CELLS` it falls back to Open3D's hash map. Both give the same weights, for
+    points on the surface, in free space, at negative coordinates and far outside the map."""
+    import edge_app.tsdf_map as tm
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(-4, 4, (20000, 3)), rng.uniform(-40, 40, (2000, 3)),
+                          room_map.sample_points(5000).points])
+    via_table = room_map.sample_weight(pts)
+    assert room_map._block_lookup() is not None
+    m2 = TsdfMap.from_arrays(room_map.config, *room_map.to_arrays())
+    monkeypatch.setattr(tm, "LOOKUP_MAX_CELLS", 0)
+    assert m2._block_lookup() is None
+    via_hash = m2.sample_weight(pts)
+    assert (via_table[-5000:] > 0).mean() > 0.9 and (via_table[:20000] == 0).mean() > 0.3
+    np.testing.assert_array_equal(via_table, via_hash)
