@@ -52,7 +52,8 @@ def depth_metrics(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5
 
     `gt_hw`, `pred_hw`: 2-D arrays in metres (any float dtype, any prediction size with the same
     aspect ratio as the ground truth within 2 %). Returns floats (metres; a5/a10/a25 in percent
-    0-100) and the ints "valid_pixels" and "invalid_pred_pixels" (see module docstring).
+    0-100), the ints "valid_pixels" and "invalid_pred_pixels" (see module docstring) and
+    "scale_pred_over_gt", the median ratio of prediction to ground truth (a diagnostic).
     """
     gt = np.asarray(gt_hw, dtype=np.float64)
     pred = np.asarray(pred_hw)
@@ -92,6 +93,10 @@ def depth_metrics(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5
         out[key] = float(100.0 * np.count_nonzero(ratio < thr) / n)
     out["valid_pixels"] = n
     out["invalid_pred_pixels"] = n_bad
+    # a diagnostic beside the protocol's metrics (which stay unaligned): median prediction /
+    # ground truth tells a frame whose depth is off in scale (e.g. a weak cost volume falling
+    # back to the training rooms' prior) from one that is off in shape
+    out["scale_pred_over_gt"] = float(np.median(p / g))
     return out
 
 

@@ -6,6 +6,11 @@ so the set covers slow and fast motion; room size, layout, textures, lighting an
 with the seed inside the generator. Already rendered seeds are kept (the command resumes).
 
 Seeds: training 1000.., validation 9000.. (never trained on).
+
+`--look-around P` gives each leg of the training paths probability P of turning to a new view from
+almost the same spot (`sim.scene.generate_scene(look_around=)`); the validation rooms keep the
+plain paths so that validation figures stay comparable between runs. A root holds one setting:
+rendering into a root made with another is refused.
 """
 from __future__ import annotations
 
@@ -35,22 +40,30 @@ def scene_settings(seed: int) -> dict:
 def _render_one(job) -> dict:
     from sim.scene import generate_scene
 
-    out, seed, frames, size_wh, fps = job
+    out, seed, frames, size_wh, fps, look_around = job
     if out.exists():
         shutil.rmtree(out)                        # an interrupted render: start it again
     return generate_scene(out, seed=seed, frames=frames, size_wh=size_wh, fps=fps, progress=False,
-                          **scene_settings(seed))
+                          look_around=look_around, **scene_settings(seed))
 
 
 def render_scenes(root, seeds, frames: int, size_wh=(256, 192), fps: float = 10.0, workers: int = 1,
-                  log=print) -> list[Path]:
+                  log=print, look_around: float = 0.0) -> list[Path]:
     """Render every seed not yet complete under `root` (in `workers` processes); returns the
     scene folders in seed order. A scene is complete once its `scene.json` exists (the
-    generator writes it last)."""
+    generator writes it last). A complete scene rendered with another `look_around` raises
+    ValueError (naming it) rather than mixing two kinds of path in one set."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     seeds = list(seeds)
-    todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps) for s in seeds
+    for s in seeds:
+        info = scene_dir(root, s) / "scene.json"
+        if info.is_file():
+            have = float(json.loads(info.read_text()).get("look_around", 0.0))
+            if have != look_around:
+                raise ValueError(f"{info.parent}: rendered with look_around={have:g}, asked for "
+                                 f"{look_around:g}; use another --root")
+    todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps, look_around) for s in seeds
             if not (scene_dir(root, s) / "scene.json").is_file()]
     t0 = time.perf_counter()
     if workers > 1:
@@ -81,14 +94,22 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="256x192", help="image size WxH (the model's input size)")
     ap.add_argument("--fps", type=float, default=10.0, help="frame rate of the camera path")
     ap.add_argument("--workers", type=int, default=1, help="rendering processes")
+    ap.add_argument("--look-around", type=float, default=0.0,
+                    help="probability that a training path's leg turns from almost the same spot (0-1)")
     a = ap.parse_args(argv)
+    if not 0 <= a.look_around <= 1:
+        ap.error(f"--look-around must be in [0, 1], got {a.look_around}")
     w, h = (int(v) for v in a.size.lower().split("x"))
     train = range(TRAIN_SEED0, TRAIN_SEED0 + a.train)
     val = range(VAL_SEED0, VAL_SEED0 + a.val)
-    render_scenes(a.root, train, a.frames, (w, h), a.fps, a.workers)
-    render_scenes(a.root, val, a.val_frames, (w, h), a.fps, a.workers)
+    try:
+        render_scenes(a.root, train, a.frames, (w, h), a.fps, a.workers, look_around=a.look_around)
+        render_scenes(a.root, val, a.val_frames, (w, h), a.fps, a.workers)
+    except ValueError as e:
+        ap.error(str(e))
     (Path(a.root) / "splits.json").write_text(json.dumps({"train": list(train), "val": list(val),
-                                                          "size_wh": [w, h], "fps": a.fps}, indent=1))
+                                                          "size_wh": [w, h], "fps": a.fps,
+                                                          "look_around": a.look_around}, indent=1))
     return 0
 
 

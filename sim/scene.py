@@ -63,7 +63,7 @@ from edge_app.frame import Frame
 from . import textures as tex
 
 GENERATOR = "edge-app-procedural-room"
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"  # 1.1: look-around legs (look_around = 0 gives the 1.0 paths)
 
 TILE = 512                     # texture tile size (level 0 of the mip pyramid)
 MIP_LEVELS = 6                 # 512 .. 16
@@ -1216,8 +1216,12 @@ def _smooth_noise(rng, n: int, sigma_frames: float, std: float, dims: int = 1) -
 
 class _PathPlanner:
     def __init__(self, layout: _Layout, renderer: _Renderer, rng: np.random.Generator,
-                 fps: float, speed: float):
+                 fps: float, speed: float, look_around: float = 0.0,
+                 look_rng: Optional[np.random.Generator] = None):
         self.L, self.r, self.rng, self.fps, self.speed = layout, renderer, rng, fps, speed
+        # look-around legs draw from their own stream: with look_around = 0 the path is the
+        # generator 1.0 path of the seed, draw for draw
+        self.look_around, self.look_rng = look_around, look_rng
         plan = layout.plan
         assert plan is not None
         self.plan = plan
@@ -1389,6 +1393,8 @@ class _PathPlanner:
                             break
                 last_revisit = n_done
                 next_revisit = int(rng.integers(80, 160))
+            if leg is None and self.look_around > 0 and self.look_rng.uniform() < self.look_around:
+                leg, nxt = self._look_around_leg(cur)
             for attempt in range(10 if leg is None else 0):
                 xy = self._random_xy(cur["p"][:2], 0.3, 1.3)
                 z = float(np.clip(cur["p"][2] + rng.normal(0, 0.25), *self.zr))
@@ -1421,6 +1427,29 @@ class _PathPlanner:
         dirs = np.concatenate(dir_list)[:frames]
         revisits = [r for r in revisits if r["revisit_frame"] < frames]
         return self._finalise(pos, dirs), revisits
+
+    def _look_around_leg(self, cur: dict):
+        """A leg that turns to a new view from (almost) the same spot: 2-12 cm of drift while
+        the view direction sweeps. Such stretches are common in handheld captures (7-Scenes:
+        2 of the 15 dev keyframes have sources 4-18 cm away but 11-22 degrees turned) and were
+        rare in generator 1.0 paths (1 % of keyframes); there the cost volume is weak and the
+        network must not fall back to the training rooms' depth prior. (None, None) when no
+        such leg passes the view checks."""
+        lr = self.look_rng
+        for _ in range(5):
+            a = lr.uniform(-math.pi, math.pi)
+            p = cur["p"] + np.array([math.cos(a), math.sin(a), 0.0]) * lr.uniform(0.02, 0.12)
+            p[2] = float(np.clip(p[2] + lr.normal(0, 0.03), *self.zr))
+            if not self._ok(p[:2]):
+                continue
+            view = self._pick_view(p, cur["yaw"])
+            if view is None:
+                continue
+            nxt = {"p": p, "yaw": view[0], "pitch": view[1]}
+            leg = self._leg(cur, nxt, check=True)
+            if leg is not None:
+                return leg, nxt
+        return None, None
 
     def _leg(self, a: dict, b: dict, check: bool):
         rng, fps = self.rng, self.fps
@@ -1496,7 +1525,7 @@ def _pose(p: np.ndarray, forward: np.ndarray) -> np.ndarray:
 
 def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), textures_dir=None,
                    speed: float = 1.0, fps: float = 30.0, noise: bool = True, progress: bool = True,
-                   overwrite: bool = False, path_variant: int = 0) -> dict:
+                   overwrite: bool = False, path_variant: int = 0, look_around: float = 0.0) -> dict:
     """Render one procedural room along a handheld-like camera path into `out_dir` (own
     sequence format: rgb/*.jpg quality 95, depth/*.png uint16 mm, frames.jsonl with K and
     world_T_cam), plus `mesh.ply` (the reference mesh, world frame, metres) and `scene.json`
@@ -1509,7 +1538,9 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     timestamps (t = i / fps seconds) and of the path sampling. noise: sensor noise on the colour
     images (depth is always exact). overwrite: replace an existing own-format folder.
     path_variant: 0 = the seed's own camera path; another int = a different path through the
-    same room (same layout, textures and lights), e.g. a revisit.
+    same room (same layout, textures and lights), e.g. a revisit. look_around: probability
+    (0-1) that a leg of the path turns to a new view from almost the same spot (rotation with
+    little translation) instead of moving 0.3-1.3 m; 0 = the generator 1.0 path.
 
     Returns stats: frames, seconds (wall time, all included), fps_rendered (frames / seconds,
     end to end), render_fps (the frame loop only: render + write), setup_seconds, room_size_m
@@ -1535,6 +1566,8 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         raise ValueError(f"speed must be a positive number, got {speed!r}")
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number, got {fps!r}")
+    if not (isinstance(look_around, (int, float)) and 0 <= look_around <= 1):
+        raise ValueError(f"look_around must be a probability in [0, 1], got {look_around!r}")
     try:
         seed = int(seed)
     except (TypeError, ValueError):
@@ -1544,7 +1577,8 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
 
     out = Path(out_dir)
     tune_allocator()  # ~20 % of frame time went to page faults of fresh ray-cast buffers
-    variant = f" path={int(path_variant)}" if path_variant else ""
+    variant = (f" path={int(path_variant)}" if path_variant else "") + \
+        (f" look_around={look_around:g}" if look_around else "")
     writer = SequenceWriter(out, name=out.name, source=f"{GENERATOR} {GENERATOR_VERSION} seed={seed}{variant}",
                             rgb_ext=".jpg", jpeg_quality=95, overwrite=overwrite)
     bar = None
@@ -1556,14 +1590,15 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         renderer = _Renderer(layout, (w, h), K, np.random.default_rng([seed, 2] if not path_variant
                                                                       else [seed, 2, int(path_variant)]), noise)
         path_rng = np.random.default_rng([seed, 1] if not path_variant else [seed, 1, int(path_variant)])
-        planner = _PathPlanner(layout, renderer, path_rng, float(fps), float(speed))
+        look_rng = np.random.default_rng([seed, 3] if not path_variant else [seed, 3, int(path_variant)])
+        planner = _PathPlanner(layout, renderer, path_rng, float(fps), float(speed), float(look_around), look_rng)
         poses, revisits = planner.plan_path(int(frames))
         clearance = renderer.clearance(poses[:, :3, 3])
         low = renderer.depth_lowres(poses, 32, 24)
         med = np.median(low.reshape(len(poses), -1), axis=1)
         in_range = float(np.mean((med >= VIEW_DEPTH_RANGE_M[0]) & (med <= VIEW_DEPTH_RANGE_M[1])))
-        _write_scene_files(out, layout, renderer, seed, (w, h), K, fps, speed, noise, lib, tdir, revisits,
-                           clearance, med)
+        _write_scene_files(out, layout, renderer, seed, (w, h), K, fps, speed, look_around, noise, lib, tdir,
+                           revisits, clearance, med)
         t_setup = time.perf_counter() - t_start
 
         if progress:
@@ -1619,8 +1654,8 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     return stats
 
 
-def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, size_wh, K, fps, speed, noise,
-                       lib, tdir, revisits, clearance, med) -> None:
+def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, size_wh, K, fps, speed, look_around,
+                       noise, lib, tdir, revisits, clearance, med) -> None:
     import open3d as o3d
     tris = renderer.tris
     mesh = o3d.geometry.TriangleMesh()
@@ -1645,6 +1680,7 @@ def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, si
         "K": np.asarray(K).tolist(),
         "fps": fps,
         "speed": speed,
+        "look_around": look_around,
         "noise": noise,
         "texture_source": lib.source,
         "textures_dir": str(tdir) if tdir is not None else None,

@@ -30,6 +30,7 @@ def test_depth_metrics_hand_computed_2x2():
     assert m["invalid_pred_pixels"] == 0
     assert m["abs_diff"] == pytest.approx(0.3425, abs=1e-6)         # (0.07+0.3+1+0)/4
     assert m["abs_rel"] == pytest.approx(0.1175, abs=1e-6)          # (0.07+0.15+0.25+0)/4
+    assert m["scale_pred_over_gt"] == pytest.approx(1.035, abs=1e-6)  # median of 0.75, 1, 1.07, 1.15
     assert m["sq_rel"] == pytest.approx(0.074975, abs=1e-6)         # (0.0049+0.045+0.25+0)/4
     assert m["rmse"] == pytest.approx(0.5231873469, abs=1e-6)       # sqrt(1.0949/4)
     assert m["log_rmse"] == pytest.approx(0.1634564683, abs=1e-6)

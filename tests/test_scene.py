@@ -194,6 +194,38 @@ def test_long_path_revisits_earlier_views():
     assert n_revisits >= 2
 
 
+def test_look_around_legs_turn_on_the_spot():
+    """Path planning only: with look_around the path gets stretches that turn with little
+    translation (keyframes that moved < 5 cm since the previous one, i.e. made keyframes by
+    rotation), as handheld captures do; the path stays smooth and clear of surfaces, and
+    look_around = 0 is the plain path."""
+    from edge_app.keyframes import KeyframeBuffer
+    lib = T.procedural_library()
+
+    def turning_keyframes(seed, look_around):
+        layout = S._build_layout(np.random.default_rng([seed, 0]), lib)
+        r = S._Renderer(layout, (64, 48), S.default_K((64, 48)), np.random.default_rng([seed, 2]), True)
+        planner = S._PathPlanner(layout, r, np.random.default_rng([seed, 1]), 10.0, 1.0, look_around,
+                                 np.random.default_rng([seed, 3]))
+        poses, _ = planner.plan_path(240)
+        _check_smooth(poses, 10.0)
+        assert r.clearance(poses[:, :3, 3]).min() >= 0.3
+        kb, n = KeyframeBuffer(), 0
+        for T_ in poses:
+            prev = kb.poses[-1] if kb.poses else None
+            if kb.offer(0, T_) and prev is not None and np.linalg.norm(T_[:3, 3] - prev[:3, 3]) < 0.05:
+                n += 1
+        return poses, n
+
+    plain = sum(turning_keyframes(seed, 0.0)[1] for seed in (0, 1, 2))
+    turning = sum(turning_keyframes(seed, 0.5)[1] for seed in (0, 1, 2))
+    assert turning >= max(6, 2 * plain), (plain, turning)
+    layout = S._build_layout(np.random.default_rng([0, 0]), lib)
+    r = S._Renderer(layout, (64, 48), S.default_K((64, 48)), np.random.default_rng([0, 2]), True)
+    base, _ = S._PathPlanner(layout, r, np.random.default_rng([0, 1]), 10.0, 1.0).plan_path(240)
+    np.testing.assert_array_equal(base, turning_keyframes(0, 0.0)[0])
+
+
 def test_room_sizes_over_seeds():
     lib = T.procedural_library()
     for seed in range(6):
@@ -283,6 +315,7 @@ def test_noise_changes_rgb_not_depth(tmp_path):
     ({"speed": 0}, "speed"),
     ({"fps": -1}, "fps"),
     ({"seed": "x"}, "seed"),
+    ({"look_around": 1.5}, "look_around"),
 ])
 def test_bad_arguments_raise(tmp_path, kw, name):
     args = {"seed": 1, "frames": 2, "size_wh": (64, 48), "progress": False}
@@ -305,3 +338,21 @@ def test_non_empty_out_dir_needs_overwrite(tmp_path):
     with pytest.raises(DatasetError):
         S.generate_scene(other, seed=1, frames=2, size_wh=(64, 48), progress=False, overwrite=True)
     assert (other / "keep.txt").exists()
+
+
+def test_training_set_refuses_to_mix_path_kinds(tmp_path):
+    """`models.scenes` keeps one look_around per root: a complete scene rendered with another
+    value is refused by name before anything is rendered, and the CLI exits 2."""
+    import json
+    from models.scenes import main, render_scenes, scene_dir
+    d = scene_dir(tmp_path, 1000)
+    d.mkdir(parents=True)
+    (d / "scene.json").write_text(json.dumps({"seed": 1000, "look_around": 0.0}))
+    with pytest.raises(ValueError, match="scene_01000.*look_around=0"):
+        render_scenes(tmp_path, [1000, 1001], 2, (64, 48), look_around=0.25, log=lambda *_: None)
+    assert not scene_dir(tmp_path, 1001).exists()
+    with pytest.raises(SystemExit) as e:
+        main(["--root", str(tmp_path), "--train", "2", "--val", "0", "--look-around", "0.25"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit):
+        main(["--root", str(tmp_path), "--look-around", "2"])
