@@ -1431,7 +1431,7 @@ class _PathPlanner:
     def _look_around_leg(self, cur: dict):
         """A leg that turns to a new view from (almost) the same spot: 2-12 cm of drift while
         the view direction sweeps. Such stretches are common in handheld captures (7-Scenes:
-        2 of the 15 dev keyframes have sources 4-18 cm away but 11-22 degrees turned) and were
+        2 of the 15 dev keyframes have sources 4-18 cm away but 6-27 degrees turned) and were
         rare in generator 1.0 paths (1 % of keyframes); there the cost volume is weak and the
         network must not fall back to the training rooms' depth prior. (None, None) when no
         such leg passes the view checks."""
