@@ -1398,12 +1398,7 @@ class _PathPlanner:
             for attempt in range(10 if leg is None else 0):
                 xy = self._random_xy(cur["p"][:2], 0.3, 1.3)
                 z = float(np.clip(cur["p"][2] + rng.normal(0, 0.25), *self.zr))
-                pnew = np.array([xy[0], xy[1], z])
-                view = self._pick_view(pnew, cur["yaw"])
-                if view is None:
-                    continue
-                nxt = {"p": pnew, "yaw": view[0], "pitch": view[1]}
-                leg = self._leg(cur, nxt, check=True)
+                leg, nxt = self._view_leg(cur, np.array([xy[0], xy[1], z]))
                 if leg is not None:
                     break
             if leg is None:
@@ -1442,14 +1437,20 @@ class _PathPlanner:
             p[2] = float(np.clip(p[2] + lr.normal(0, 0.03), *self.zr))
             if not self._ok(p[:2]):
                 continue
-            view = self._pick_view(p, cur["yaw"])
-            if view is None:
-                continue
-            nxt = {"p": p, "yaw": view[0], "pitch": view[1]}
-            leg = self._leg(cur, nxt, check=True)
+            leg, nxt = self._view_leg(cur, p)
             if leg is not None:
                 return leg, nxt
         return None, None
+
+    def _view_leg(self, cur: dict, p: np.ndarray):
+        """(leg, waypoint) to a view picked from position `p`, or (None, None) when no view or
+        leg passes the checks."""
+        view = self._pick_view(p, cur["yaw"])
+        if view is None:
+            return None, None
+        nxt = {"p": p, "yaw": view[0], "pitch": view[1]}
+        leg = self._leg(cur, nxt, check=True)
+        return (None, None) if leg is None else (leg, nxt)
 
     def _leg(self, a: dict, b: dict, check: bool):
         rng, fps = self.rng, self.fps
