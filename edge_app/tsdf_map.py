@@ -31,7 +31,7 @@ from .geometry import invert_T
 _CPU = o3c.Device("CPU:0")
 BLOCK_NEAR_M = 0.05  # blocks closer to the camera plane than this are not ray cast
 RANGE_MAP_DOWN = 8   # Open3D ray-cast range map: 1 pixel per 8x8 image pixels
-LOOKUP_MAX_CELLS = 1 << 22  # dense block lookup table up to 16 MB (e.g. 33 x 33 x 4 m of 16 cm blocks)
+LOOKUP_MAX_CELLS = 1 << 22  # dense block lookup table up to 16 MB (e.g. 65 x 65 x 4 m of 16 cm blocks)
 
 
 @dataclass(frozen=True)
