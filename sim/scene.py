@@ -30,7 +30,8 @@ legs between viewpoints follow a clearance-aware grid path, eased in time and sm
 small hand shake and a few degrees of roll; about every 100-200 frames the path returns to an
 earlier viewpoint and view direction (a revisit). Every leg is checked with a low-resolution
 render: the median depth in view must lie in 0.5-4 m for most frames, else the viewpoint is
-drawn again.
+drawn again. With `look_around` > 0 (generator 1.1) some legs instead turn to a
+new view from almost the same spot (panning), from their own random stream.
 
 Everything is deterministic per seed (numpy `default_rng` streams derived from the seed; Open3D's
 ray casting is deterministic; files are written in order by one background thread).
