@@ -207,6 +207,10 @@ def main(argv=None) -> int:
                 "textures": "textures/permissive (no dtd10)", "lr": args.get("lr"),
                 "batch": args.get("batch"), "train_seconds": round(ck["state"]["train_seconds"]),
                 "hint_scenes": args.get("hint_scenes")}
+    if args.get("real_val") not in (None, "None"):
+        # the run scored its checkpoints on this dataset (models.train --real-val): a checkpoint
+        # chosen by that score was selected on it
+        training["real_validation_dataset"] = args["real_val"]
     val_log = a.run / "val.jsonl"
     if val_log.is_file():        # the run's held-out validation, up to the packaged step
         recs = [json.loads(x) for x in val_log.read_text().splitlines() if x.strip()]

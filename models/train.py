@@ -78,6 +78,29 @@ def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, 
     return res
 
 
+def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=None) -> dict:
+    """No-hint metrics of the network as it would ship: exported and quantised like
+    `models.package` (int8 scored), run through the runtime pipeline (`edge-app eval model
+    --modes no-hint`) on a real dataset with ground truth, e.g. the 7-Scenes dev frames.
+
+    Why: on 2026-12-17 synthetic validation improved (.089 -> .064) while 7-Scenes got much
+    worse (.188 -> .273); a run has to see real data to know which checkpoint to keep. That is
+    model selection on that dataset, and `models.package` records it in the manifest."""
+    import copy
+    import tempfile
+
+    from edge_app.datasets import open_sequence
+    from edge_app.depth_model import DepthModel
+    from edge_app.model_eval import evaluate_modes
+
+    from .package import build_model_folder
+    with tempfile.TemporaryDirectory() as tmp:
+        build_model_folder(copy.deepcopy(net).cpu(), Path(tmp), calib_seqs, calib_samples=16)
+        res = evaluate_modes(open_sequence(dataset), DepthModel(tmp, "int8"), ["no-hint"], frames=frames)
+    m = res[0]["mean"]
+    return {k: m[k] for k in ("abs_rel", "abs_diff", "a25", "scale_pred_over_gt", "frames") if k in m}
+
+
 def load_split(root: Path, split: str, image_wh, log=print) -> list:
     meta = json.loads((root / "splits.json").read_text())
     seqs = []
@@ -123,6 +146,10 @@ def main(argv=None) -> int:
                     help="also blur and pixel noise (models.data._jitter); experimental, off by default")
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-samples", type=int, default=160)
+    ap.add_argument("--real-val", type=Path, default=None,
+                    help="a real dataset with ground truth (e.g. 7-Scenes dev) scored at every validation: "
+                         "no-hint metrics of the int8 model through the runtime (about 1.5 min on 2 cores)")
+    ap.add_argument("--real-val-frames", type=int, default=None, help="only the first N frames of --real-val")
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--ckpt-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
@@ -272,6 +299,8 @@ def main(argv=None) -> int:
         if state["step"] % a.val_every == 0:
             t0 = time.perf_counter()
             res = validate(net, val, dev, a.batch)
+            if a.real_val is not None:
+                res["real_no_hint"] = real_validation(net, a.real_val, train_seqs[:2], a.real_val_frames)
             rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
                    "hint_stage": state["hints"] is not None, **res}
             with open(a.out / "val.jsonl", "a") as f:

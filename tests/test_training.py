@@ -100,6 +100,27 @@ def test_training_run_hint_stage_validation_and_resume(synth_root, tmp_path):
     assert "resumed" in log and "samples/s" in log and "ETA" in log
 
 
+def test_real_validation_scores_the_packaged_int8_model_and_the_manifest_says_so(synth_root, tmp_path):
+    """`--real-val DATASET`: every validation also exports and quantises the network and scores
+    it without hints through the runtime pipeline on that dataset (here a rendered room stands
+    in for the 7-Scenes frames); `models.package` then names the dataset in the manifest."""
+    from models.package import main as package
+    from models.train import main
+    out = tmp_path / "run"
+    assert main(["--data", str(synth_root), "--out", str(out), "--batch", "2", "--steps", "2",
+                 "--val-every", "2", "--val-samples", "2", "--log-every", "1", "--threads", "2",
+                 "--real-val", str(synth_root / "scene_09000")]) == 0
+    rec = [json.loads(x) for x in (out / "val.jsonl").read_text().splitlines()][-1]
+    real = rec["real_no_hint"]
+    assert real["frames"] >= 1 and 0 < real["abs_rel"] < 10 and real["scale_pred_over_gt"] > 0
+    assert "real_no_hint: abs_rel" in (out / "train.log").read_text()
+    assert package(["--run", str(out), "--data", str(synth_root), "--out", str(tmp_path / "m"),
+                    "--calib-scenes", "1", "--calib-samples", "2"]) == 0
+    manifest = json.loads((tmp_path / "m" / "manifest.json").read_text())
+    assert manifest["training"]["real_validation_dataset"] == str(synth_root / "scene_09000")
+    assert manifest["training"]["validation"][-1]["real_no_hint"] == real
+
+
 def test_scene_with_a_picture_too_tall_for_its_wall_renders():
     """Seed 1020 once crashed the layout (a tall picture in a low room; with the shared
     permissive textures, which decide what pictures a room gets)."""
