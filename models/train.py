@@ -148,7 +148,7 @@ def main(argv=None) -> int:
     ap.add_argument("--val-samples", type=int, default=160)
     ap.add_argument("--real-val", type=Path, default=None,
                     help="a real dataset with ground truth (e.g. 7-Scenes dev) scored at every validation: "
-                         "no-hint metrics of the int8 model through the runtime (about 1.5 min on 2 cores)")
+                         "no-hint metrics of the int8 model through the runtime (~1 min per validation here)")
     ap.add_argument("--real-val-frames", type=int, default=None, help="only the first N frames of --real-val")
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--ckpt-minutes", type=float, default=10.0)
@@ -184,6 +184,12 @@ def main(argv=None) -> int:
         state = saved["state"]
         log(f"resumed {ck} at step {state['step']}")
 
+    if a.real_val is not None:
+        from edge_app.datasets import open_sequence
+        try:
+            open_sequence(a.real_val)          # a wrong path fails now, not at the first validation
+        except ValueError as e:
+            raise SystemExit(f"--real-val: {e}") from None
     train_seqs = load_split(a.data, "train", cfg.image_wh, log)
     n_synth = len(train_seqs)
     for p in a.extra:

@@ -119,6 +119,9 @@ def test_real_validation_scores_the_packaged_int8_model_and_the_manifest_says_so
     manifest = json.loads((tmp_path / "m" / "manifest.json").read_text())
     assert manifest["training"]["real_validation_dataset"] == str(synth_root / "scene_09000")
     assert manifest["training"]["validation"][-1]["real_no_hint"] == real
+    with pytest.raises(SystemExit, match="--real-val"):
+        main(["--data", str(synth_root), "--out", str(tmp_path / "run2"), "--steps", "1",
+              "--real-val", str(tmp_path / "no-such-dataset")])
 
 
 def test_scene_with_a_picture_too_tall_for_its_wall_renders():
