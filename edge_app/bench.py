@@ -40,30 +40,25 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
     # Two passes, each on a fresh map: the first ("cold") runs while the process's allocator
     # and caches settle and was up to 2x slower here; the second is the steady state of a
     # long-running pipeline and is what the goals are checked against.
+    # Each render is preceded by the culled Open3D ray cast alone for the same frame (the
+    # baseline `render` is compared with), so that both see the same machine load.
     passes = []
     for name in ("cold", "steady"):
-        t_int, t_ren = [], []
+        t_int, t_ren, t_cast = [], [], []
         m = TsdfMap()
         for d, K, T in tqdm(frames, desc=f"integrate ({name})", unit="frame", disable=not progress):
             t0 = time.perf_counter()
             m.integrate(d, K, T)
             t_int.append(time.perf_counter() - t0)
-        for d, K, T in tqdm(frames, desc=f"render ({name})", unit="frame", disable=not progress):
+        for d, K, T in tqdm(frames, desc=f"ray cast alone, render ({name})", unit="frame", disable=not progress):
             t0 = time.perf_counter()
+            m.ray_cast_depth(K, T, size_wh)
+            t1 = time.perf_counter()
             m.render(K, T, size_wh, min_confidence=0.025)
-            t_ren.append(time.perf_counter() - t0)
-        passes.append((t_int, t_ren))
-    (cold_int, cold_ren), (t_int, t_ren) = passes
-    # the baseline: culling + Open3D's ray cast alone, interleaved with the full render frame
-    # by frame so that both see the same machine load
-    t_cast, t_ren2 = [], []
-    for d, K, T in tqdm(frames, desc="ray cast alone vs render", unit="frame", disable=not progress):
-        t0 = time.perf_counter()
-        m.ray_cast_depth(K, T, size_wh)
-        t1 = time.perf_counter()
-        m.render(K, T, size_wh, min_confidence=0.025)
-        t_cast.append(t1 - t0)
-        t_ren2.append(time.perf_counter() - t1)
+            t_cast.append(t1 - t0)
+            t_ren.append(time.perf_counter() - t1)
+        passes.append((t_int, t_ren, t_cast))
+    (cold_int, cold_ren, _), (t_int, t_ren, t_cast) = passes
     t_small = []
     for d, K, T in tqdm(frames, desc=f"render {hint_wh[0]}x{hint_wh[1]}", unit="frame", disable=not progress):
         Ks = scale_K(K, size_wh, hint_wh)
@@ -97,7 +92,7 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
         "integrate": _stats_ms(t_int), "render_with_confidence": _stats_ms(t_ren),
         "render_with_confidence_at_hint_size": {**_stats_ms(t_small), "size_wh": list(hint_wh)},
         "open3d_ray_cast_alone": _stats_ms(t_cast),
-        "render_vs_ray_cast_alone": round(float(np.median(t_ren2) / np.median(t_cast)), 3),
+        "render_vs_ray_cast_alone": round(float(np.median(t_ren) / np.median(t_cast)), 3),
         "cold_first_pass": {"integrate": _stats_ms(cold_int), "render_with_confidence": _stats_ms(cold_ren)},
         "mesh_extraction": _stats_ms(t_mesh), "save": _stats_ms(t_save), "load": _stats_ms(t_load),
         "load_and_first_render": _stats_ms(t_first), "map_file_bytes": int(map_bytes),

@@ -134,14 +134,14 @@ class TsdfMap:
                 return None
             origin = keys.min(0)
             dims = keys.max(0) - origin + 1
-            if int(np.prod(dims.astype(np.int64))) > LOOKUP_MAX_CELLS:
-                self._lookup_cache = (None,)
-            else:
-                table = np.full(int(np.prod(dims)), -1, np.int32)
+            cells = int(np.prod(dims.astype(np.int64)))
+            self._lookup_cache = ()                      # too large: callers use the hash map
+            if cells <= LOOKUP_MAX_CELLS:
+                table = np.full(cells, -1, np.int32)
                 k = keys - origin
                 table[(k[:, 0] * dims[1] + k[:, 1]) * dims[2] + k[:, 2]] = buf
-                self._lookup_cache = (origin.astype(np.int32), dims.astype(np.int32), table)
-        return None if self._lookup_cache[0] is None else self._lookup_cache
+                self._lookup_cache = (origin, dims, table)
+        return self._lookup_cache or None
 
     def to_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keys N,3 int32, tsdf N,res³ float32, weight N,res³ float32), sorted by key."""
@@ -440,8 +440,7 @@ class TsdfMap:
             found = inside & (buf >= 0)
         else:
             b, f = self.vbg.hashmap().find(o3c.Tensor(np.ascontiguousarray(keys)))
-            buf = b.numpy().astype(np.int32)
-            found = f.numpy().astype(bool)
+            buf, found = b.numpy(), f.numpy().astype(bool)
         _, weight = self._views()
         idx = np.where(found, buf.astype(np.int64) * (res ** 3) + flat, 0)
         return np.where(found, weight.reshape(-1).take(idx), np.float32(0))

@@ -217,13 +217,15 @@ def test_look_around_legs_turn_on_the_spot():
                 n += 1
         return poses, n
 
-    plain = sum(turning_keyframes(seed, 0.0)[1] for seed in (0, 1, 2))
+    plain = [turning_keyframes(seed, 0.0) for seed in (0, 1, 2)]
     turning = sum(turning_keyframes(seed, 0.5)[1] for seed in (0, 1, 2))
-    assert turning >= max(6, 2 * plain), (plain, turning)
-    layout = S._build_layout(np.random.default_rng([0, 0]), lib)
-    r = S._Renderer(layout, (64, 48), S.default_K((64, 48)), np.random.default_rng([0, 2]), True)
-    base, _ = S._PathPlanner(layout, r, np.random.default_rng([0, 1]), 10.0, 1.0).plan_path(240)
-    np.testing.assert_array_equal(base, turning_keyframes(0, 0.0)[0])
+    n_plain = sum(n for _, n in plain)
+    assert turning >= max(6, 2 * n_plain), (n_plain, turning)
+    # look_around = 0 is the generator 1.0 path: camera positions every 60 frames of seed 0 as
+    # the 1.0 code (commit 13c8321) planned them
+    gen_1_0 = [[5.266855, 2.9459, 1.929552], [5.114152, 3.154893, 1.201504],
+               [5.048453, 2.262357, 0.791916], [5.214969, 3.573799, 1.205744]]
+    np.testing.assert_allclose(plain[0][0][::60, :3, 3], gen_1_0, atol=1e-5)
 
 
 def test_room_sizes_over_seeds():
