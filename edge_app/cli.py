@@ -210,6 +210,19 @@ def cmd_eval_model(args) -> int:
     return 0
 
 
+def cmd_eval_hints(args) -> int:
+    from .datasets import open_sequence
+    from .depth_model import DepthModel
+    from .hint_probe import format_probe_table, probe_hints
+    model = DepthModel(args.model, args.precision, threads=args.threads)
+    confs = [float(c) for c in args.confidences.split(",")]
+    res = probe_hints(open_sequence(args.dataset), model, args.wrong_scale, confs, frames=args.frames,
+                      progress=None if args.quiet else _progress)
+    print(format_probe_table(res))
+    _write_json(args.json, {"dataset": str(args.dataset), **res})
+    return 0
+
+
 def cmd_eval_revisit(args) -> int:
     from .datasets import open_sequence
     from .depth_model import DepthModel
@@ -421,6 +434,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", default=None, metavar="NAME",
                    help="also write the table into the model folder's manifest as metrics.NAME_PRECISION "
                         "(e.g. 7scenes_dev)")
+
+    p = add(ev, "hints", cmd_eval_hints, "how the depth model responds to hints of known quality: ground "
+            "truth and ground truth too far, each at a low and a high confidence, against no hint")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
+    p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
+    p.add_argument("--wrong-scale", type=float, default=1.25, help="the wrong hint is the ground truth times this")
+    p.add_argument("--confidences", default="0.05,0.5", help="comma-separated hint confidences in (0, 1]")
+    p.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+    p.add_argument("--json", default=None)
 
     p = add(ev, "revisit", cmd_eval_revisit, "first visit on frames before --split builds a map; the rest is "
             "revisited with aligned poses and with randomly moved poses (relocalising first); Abs Rel, "

@@ -125,6 +125,26 @@ def _jitter(rng: np.random.Generator, camera: bool = False):
 
 FLIP_44 = np.diag([-1.0, 1.0, 1.0, 1.0])
 
+# truth hints (`TrainSet.truth_hint_p`): relative error (log std) of a hint pixel at confidence 0
+# and at TRUTH_FULL_CONF or more, linear between
+TRUTH_SIGMA_LOW_CONF, TRUTH_SIGMA_FULL_CONF, TRUTH_FULL_CONF = 0.3, 0.02, 0.5
+
+
+def truth_hint(rng: np.random.Generator, gt_hw: np.ndarray, hint_d_hw: np.ndarray, hint_c_hw: np.ndarray):
+    """A hint whose error follows its confidence: the ground truth times exp(e) on the pixels of
+    a rendered TSDF hint, with that hint's confidences. e = sigma(conf) * (z + 0.3 z_pixel): one
+    error per sample (real hints are off in scale per frame), a little per pixel; sigma falls
+    from 0.3 at confidence 0 to 0.02 at 0.5. Why: hints from the network's own predictions have
+    errors tied to the current frame's own error, which taught a Hint MLP fine-tune to read them
+    in a way that hurt with correct hints on unseen rooms (README); these teach what confidence
+    means."""
+    has = (hint_d_hw > 0) & (gt_hw > 0)
+    t = np.clip(hint_c_hw / TRUTH_FULL_CONF, 0.0, 1.0)
+    sigma = TRUTH_SIGMA_LOW_CONF + (TRUTH_SIGMA_FULL_CONF - TRUTH_SIGMA_LOW_CONF) * t
+    e = sigma * (rng.normal() + 0.3 * rng.normal(size=gt_hw.shape))
+    return (np.where(has, gt_hw * np.exp(e), 0.0).astype(np.float32),
+            np.where(has, hint_c_hw, 0.0).astype(np.float32))
+
 
 class TrainSet(torch.utils.data.Dataset):
     """Samples of several sequences as network tensors.
@@ -133,15 +153,18 @@ class TrainSet(torch.utils.data.Dataset):
     whose sequence has no hints of the drawn kind gets none. augment: colour jitter and random
     horizontal flips (the images, K's cx and the poses are mirrored together, so the geometry
     stays consistent); `camera_augment` adds blur and pixel noise (`_jitter`; off by default:
-    the only run with it, restarted from the shipped model, got worse, see the README)."""
+    the only run with it, restarted from the shipped model, got worse, see the README).
+    truth_hint_p: the share of hinted samples whose hint depth is replaced by `truth_hint`
+    (off by default; the paper trains on the network's own hints only)."""
 
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
                  hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None,
-                 camera_augment: bool = False):
+                 camera_augment: bool = False, truth_hint_p: float = 0.0):
         self.seqs = seqs
         self.S = n_sources
         self.augment = augment
         self.camera_augment = camera_augment
+        self.truth_hint_p = truth_hint_p
         self.hint_mix = np.asarray(hint_mix, np.float64) / np.sum(hint_mix)
         self.seed = seed
         self.items = samples if samples is not None else [
@@ -164,6 +187,8 @@ class TrainSet(torch.utils.data.Dataset):
         if kind != HINT_NONE and kind in seq.hints:
             hd, hc = seq.hints[kind]
             hint_d, hint_c = hd[i].astype(np.float32), hc[i].astype(np.float32)
+            if self.truth_hint_p and rng.random() < self.truth_hint_p:
+                hint_d, hint_c = truth_hint(rng, depth[0], hint_d, hint_c)
         else:
             kind = HINT_NONE
             hint_d = np.zeros_like(depth[0])

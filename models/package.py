@@ -206,7 +206,7 @@ def main(argv=None) -> int:
                 "val_seeds": splits["val"], "extra_sequences": args.get("extra", "[]"),
                 "textures": "textures/permissive (no dtd10)", "lr": args.get("lr"),
                 "batch": args.get("batch"), "train_seconds": round(ck["state"]["train_seconds"]),
-                "hint_scenes": args.get("hint_scenes")}
+                "hint_scenes": args.get("hint_scenes"), "train_only": args.get("train_only", "all")}
     if args.get("real_val") not in (None, "None"):
         # the run scored its checkpoints on this dataset (models.train --real-val): a checkpoint
         # chosen by that score was selected on it

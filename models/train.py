@@ -11,6 +11,11 @@ network predicts every training and validation frame without a hint, the predict
 into TSDFs (`models.hints`), and from then on samples get no hint (50%), a hint from the whole
 sequence's TSDF (25%) or from the TSDF of the frames before the current one (25%).
 
+`--train-only hint-mlp` fine-tunes the Hint MLP alone on the sequences that have hints: the rest of
+the network is frozen (eval mode), and a keep term holds the Hint MLP's output on no-hint inputs
+(|hint - plane| = -1) at its starting weights, so the no-hint depth stays that of the starting
+network while the network learns to read hints.
+
 `--hint-refresh-every N` makes the hints again from the current network once the ones in use
 are N steps old (a new `OUT/hints_stepS` folder; the old one can then be deleted).
 
@@ -32,7 +37,7 @@ import torch
 
 from edge_app.metrics import depth_metrics
 
-from .data import HINT_FULL, HINT_NONE, TrainSet, load_sequence
+from .data import HINT_FULL, HINT_NONE, HINT_PARTIAL, TrainSet, load_sequence
 from .losses import total_loss
 from .network import CONFIGS, DoubleTake
 
@@ -57,9 +62,10 @@ def depth_errors(pred, gt) -> dict:
 
 
 @torch.no_grad()
-def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, HINT_FULL)) -> dict:
-    """Mean metrics over the fixed validation samples, without hints and with full-TSDF hints
-    (the latter only once the validation sequences have hints)."""
+def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, HINT_FULL, HINT_PARTIAL)) -> dict:
+    """Mean metrics over the fixed validation samples, without hints, with full-TSDF hints
+    ("hint") and with the TSDF of the frames before each one ("hint_partial"); hinted kinds
+    only once the validation sequences have hints."""
     net.eval()
     res = {}
     for kind in kinds:
@@ -72,16 +78,16 @@ def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, 
             pred = torch.exp(forward(net, b)[-1])
             acc.append((len(b["gt"]), depth_errors(pred, b["gt"])))
         n = sum(a for a, _ in acc)
-        res["no_hint" if kind == HINT_NONE else "hint"] = {
+        res[{HINT_NONE: "no_hint", HINT_FULL: "hint", HINT_PARTIAL: "hint_partial"}[kind]] = {
             k: sum(a * m[k] for a, m in acc) / n for k in acc[0][1]}
     net.train()
     return res
 
 
-def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=None) -> dict:
-    """No-hint metrics of the network as it would ship: exported and quantised like
+def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=None, modes=("no-hint",)) -> dict:
+    """{"real_<mode>": metrics} of the network as it would ship: exported and quantised like
     `models.package` (int8 scored), run through the runtime pipeline (`edge-app eval model
-    --modes no-hint`) on a real dataset with ground truth, e.g. the 7-Scenes dev frames.
+    --modes ...`) on a real dataset with ground truth, e.g. the 7-Scenes dev frames.
 
     Why: on 2026-12-17 synthetic validation improved (.089 -> .064) while 7-Scenes got much
     worse (.188 -> .273); a run has to see real data to know which checkpoint to keep. That is
@@ -96,9 +102,9 @@ def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=Non
     from .package import build_model_folder
     with tempfile.TemporaryDirectory() as tmp:
         build_model_folder(copy.deepcopy(net).cpu(), Path(tmp), calib_seqs, calib_samples=16)
-        res = evaluate_modes(open_sequence(dataset), DepthModel(tmp, "int8"), ["no-hint"], frames=frames)
-    m = res[0]["mean"]
-    return {k: m[k] for k in ("abs_rel", "abs_diff", "a25", "scale_pred_over_gt", "frames") if k in m}
+        res = evaluate_modes(open_sequence(dataset), DepthModel(tmp, "int8"), list(modes), frames=frames)
+    keep = ("abs_rel", "abs_diff", "a25", "scale_pred_over_gt", "frames")
+    return {f"real_{r['mode'].replace('-', '_')}": {k: r["mean"][k] for k in keep if k in r["mean"]} for r in res}
 
 
 def load_split(root: Path, split: str, image_wh, log=print) -> list:
@@ -150,12 +156,33 @@ def main(argv=None) -> int:
                     help="a real dataset with ground truth (e.g. 7-Scenes dev) scored at every validation: "
                          "no-hint metrics of the int8 model through the runtime (~1 min per validation here)")
     ap.add_argument("--real-val-frames", type=int, default=None, help="only the first N frames of --real-val")
+    ap.add_argument("--real-val-modes", default="no-hint",
+                    help="comma-separated `edge-app eval model` modes scored on --real-val (e.g. no-hint,incremental)")
+    ap.add_argument("--hint-mix", default="0.5,0.25,0.25",
+                    help="probabilities of no hint, full-sequence hint, partial hint in the hint stage (the paper's mix)")
+    ap.add_argument("--train-only", choices=("all", "hint-mlp"), default="all",
+                    help="hint-mlp: train the Hint MLP alone, the rest frozen, no-hint output held (see above)")
+    ap.add_argument("--truth-hints", type=float, default=0.0,
+                    help="share of hinted training samples whose hint is the ground truth with an error that "
+                         "follows the confidence (models.data.truth_hint); 0 = the paper's own-prediction hints only")
+    ap.add_argument("--keep-weight", type=float, default=10.0,
+                    help="--train-only hint-mlp: weight of the squared change of the Hint MLP's no-hint output")
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--ckpt-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
+    try:
+        hint_mix = np.array([float(x) for x in a.hint_mix.split(",")])
+    except ValueError:
+        hint_mix = np.zeros(0)
+    if hint_mix.shape != (3,) or (hint_mix < 0).any() or hint_mix.sum() <= 0:
+        raise SystemExit(f"--hint-mix: want three non-negative probabilities 'none,full,partial', got {a.hint_mix!r}")
+    real_val_modes = [m for m in a.real_val_modes.split(",") if m]
+    bad = sorted(set(real_val_modes) - {"no-hint", "incremental", "revisit", "offline"})
+    if bad or not real_val_modes:
+        raise SystemExit(f"--real-val-modes: unknown mode(s) {bad or a.real_val_modes!r}")
 
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -172,7 +199,12 @@ def main(argv=None) -> int:
 
     torch.manual_seed(a.seed)
     net = DoubleTake(cfg).to(dev)
-    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
+    hint_only = a.train_only == "hint-mlp"
+    for p in net.parameters():
+        p.requires_grad_(not hint_only)
+    for p in net.hint_mlp.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=a.lr, weight_decay=1e-4)
     state = {"step": 0, "epoch": 0, "pos": 0, "hints": None, "samples_seen": 0, "train_seconds": 0.0}
     ck = a.out / CKPT
     if ck.is_file():
@@ -180,9 +212,34 @@ def main(argv=None) -> int:
         if saved["config"] != cfg.name:
             raise SystemExit(f"{ck} is a '{saved['config']}' run, not '{cfg.name}'")
         net.load_state_dict(saved["net"])
-        opt.load_state_dict(saved["opt"])
         state = saved["state"]
+        if state.get("train_only", "all") == a.train_only:
+            opt.load_state_dict(saved["opt"])
+        else:
+            # another parameter set from here on: a fresh optimiser, warmed up again
+            log(f"training {a.train_only} from step {state['step']} (was {state.get('train_only', 'all')}): "
+                f"fresh optimiser, {a.warmup}-step warm-up")
+            state.update(train_only=a.train_only, warm_from=state["step"], warmup=a.warmup, pos=0,
+                         validate_start=True)
         log(f"resumed {ck} at step {state['step']}")
+    state["train_only"] = a.train_only
+    keep_anchor = None
+    if hint_only:
+        if state["hints"] is None and a.hint_from > state["step"]:
+            raise SystemExit(f"--train-only hint-mlp needs hints: give --hint-from {state['step']} or lower "
+                             f"(the run is at step {state['step']})")
+        # the Hint MLP as it was when this mode started: its no-hint output is held there
+        state.setdefault("hint_mlp_anchor", {k: v.detach().clone() for k, v in net.hint_mlp.state_dict().items()})
+        import copy
+        keep_anchor = copy.deepcopy(net.hint_mlp)
+        keep_anchor.load_state_dict(state["hint_mlp_anchor"])
+        keep_anchor.requires_grad_(False)
+        hint_io = {}
+        net.hint_mlp.register_forward_hook(lambda m, inp, out: hint_io.update(x=inp[0], y=out))
+
+    def train_mode():
+        """Frozen parts stay in eval mode (their norms use the running statistics)."""
+        net.eval() if hint_only else net.train()
 
     if a.real_val is not None:
         from edge_app.datasets import open_sequence
@@ -196,7 +253,8 @@ def main(argv=None) -> int:
         train_seqs.append(load_sequence(p, cfg.image_wh))
         log(f"extra: {p} ({len(train_seqs[-1])} frames)")
     val_seqs = load_split(a.data, "val", cfg.image_wh, log)
-    train = TrainSet(train_seqs, cfg.sources, augment=True, seed=a.seed, camera_augment=a.camera_augment)
+    train = TrainSet(train_seqs, cfg.sources, augment=True, seed=a.seed, camera_augment=a.camera_augment,
+                     truth_hint_p=a.truth_hints)
     val_all = TrainSet(val_seqs, cfg.sources, augment=False)
     pick = np.linspace(0, len(val_all) - 1, min(a.val_samples, len(val_all))).astype(int)
     val = TrainSet(val_seqs, cfg.sources, augment=False, samples=[val_all.items[i] for i in pick])
@@ -213,7 +271,10 @@ def main(argv=None) -> int:
         hdir = a.out / f"hints_step{state['hints']}"
         if not hints_for_sequences(net_at_hint_start(), hinted_seqs(), hdir, dev, log=log, deadline=deadline):
             return False
-        train.hint_mix = np.array([0.5, 0.25, 0.25])
+        train.hint_mix = hint_mix / hint_mix.sum()
+        if hint_only:       # the Hint MLP learns only where there are hints
+            train.items = [it for it in train.items if train.seqs[it[0]].hints]
+            log(f"--train-only hint-mlp: {len(train.items)} training samples of sequences with hints")
         return True
 
     def hinted_seqs() -> list:
@@ -234,6 +295,22 @@ def main(argv=None) -> int:
 
     hints_ready = state["hints"] is None or attach_hints()
 
+    def run_validation():
+        t0 = time.perf_counter()
+        res = validate(net, val, dev, a.batch)
+        train_mode()
+        if a.real_val is not None:
+            res.update(real_validation(net, a.real_val, train_seqs[:2], a.real_val_frames, real_val_modes))
+        rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
+               "hint_stage": state["hints"] is not None, "train_only": a.train_only, **res}
+        with open(a.out / "val.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        log("validation " + " | ".join(f"{k}: " + " ".join(f"{m} {v:.4f}" for m, v in r.items())
+                                       for k, r in res.items()) + f" ({time.perf_counter() - t0:.0f} s)")
+
+    if hints_ready and state.pop("validate_start", False):
+        run_validation()        # the starting point of a fine-tune, scored like every later step
+
     t_ckpt = t_start
     t_rate, n_rate = time.perf_counter(), 0
     sum_parts: dict = {}
@@ -246,7 +323,7 @@ def main(argv=None) -> int:
         log(f"checkpoint {ck} at step {state['step']}{tag}")
     checkpoint.t = time.perf_counter()
 
-    net.train()
+    train_mode()
     while state["step"] < a.steps and hints_ready:
         if time.perf_counter() > deadline:
             log(f"time limit of {a.hours} h reached")
@@ -269,6 +346,12 @@ def main(argv=None) -> int:
         b = _batch_to(torch.utils.data.default_collate([train[int(i)] for i in idx]), dev)
         outs = forward(net, b)
         loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"], b["world_T_src"])
+        if hint_only:
+            x = hint_io["x"]
+            none = (x[:, 1:2] < 0).to(x.dtype)               # |hint - plane| is -1 where there is no hint
+            keep = (((hint_io["y"] - keep_anchor(x)) ** 2) * none).sum() / none.sum().clamp(min=1.0)
+            parts["keep"] = float(keep.detach())
+            loss = loss + a.keep_weight * keep
         if not torch.isfinite(loss):
             # one bad batch (e.g. a degenerate view) must not end a chunk: skip it, but stop when
             # it keeps happening (the weights have diverged; the last checkpoint is kept)
@@ -285,7 +368,7 @@ def main(argv=None) -> int:
             g["lr"] = a.lr * min(1.0, (state["step"] - state.get("warm_from", 0) + 1) / state.get("warmup", a.warmup))
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+        torch.nn.utils.clip_grad_norm_([p for p in net.parameters() if p.requires_grad], 10.0)
         opt.step()
         state["step"] += 1
         state["pos"] += a.batch
@@ -303,16 +386,7 @@ def main(argv=None) -> int:
                 f"{n_rate / dt:.2f} samples/s | chunk ETA {left / max(steps_s, 1e-9) / 60:.0f} min")
             t_rate, n_rate, sum_parts = time.perf_counter(), 0, {}
         if state["step"] % a.val_every == 0:
-            t0 = time.perf_counter()
-            res = validate(net, val, dev, a.batch)
-            if a.real_val is not None:
-                res["real_no_hint"] = real_validation(net, a.real_val, train_seqs[:2], a.real_val_frames)
-            rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
-                   "hint_stage": state["hints"] is not None, **res}
-            with open(a.out / "val.jsonl", "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            log("validation " + " | ".join(f"{k}: " + " ".join(f"{m} {v:.4f}" for m, v in r.items())
-                                           for k, r in res.items()) + f" ({time.perf_counter() - t0:.0f} s)")
+            run_validation()
             t_rate, n_rate, sum_parts = time.perf_counter(), 0, {}
         if time.perf_counter() - t_ckpt > a.ckpt_minutes * 60:
             checkpoint()

@@ -74,6 +74,28 @@ def test_hint_mix_and_missing_hints(synth_root):
         assert float(s["hint_depth"].mean()) == want
 
 
+def test_truth_hints_are_as_wrong_as_their_confidence_says():
+    """`truth_hint`: ground truth where the rendered hint has pixels, with their confidences,
+    and an error (log std) near 0.3 at confidence 0 and 0.02 at 0.5 and above."""
+    from models.data import truth_hint
+    gt = np.full((8, 10), 2.0, np.float32)
+    gt[0, 0] = 0.0                                        # no ground truth: no hint either
+    hd = np.ones_like(gt)
+    hd[7, 9] = 0.0                                        # no rendered hint: none
+    hc = np.zeros_like(gt)
+    hc[:, 5:] = 0.8
+    rng = np.random.default_rng(0)
+    logs = []
+    for _ in range(400):
+        d, c = truth_hint(rng, gt, hd, hc)
+        assert d[0, 0] == 0 and d[7, 9] == 0 and c[7, 9] == 0 and (d[1:7] > 0).all()
+        assert np.array_equal(c[1:7], hc[1:7])
+        logs.append(np.log(d[3] / gt[3]))
+    logs = np.array(logs)
+    low, high = logs[:, :5].std(), logs[:, 5:].std()
+    assert 0.25 < low < 0.37 and 0.015 < high < 0.03, (low, high)
+
+
 def test_training_run_hint_stage_validation_and_resume(synth_root, tmp_path):
     from models.train import main
     out = tmp_path / "run"
@@ -98,6 +120,31 @@ def test_training_run_hint_stage_validation_and_resume(synth_root, tmp_path):
     assert not torch.equal(ck2["net"]["heads.3.weight"], w_before)
     log = (out / "train.log").read_text()
     assert "resumed" in log and "samples/s" in log and "ETA" in log
+
+
+def test_hint_mlp_fine_tune_moves_only_the_hint_mlp(synth_root, tmp_path):
+    """`--train-only hint-mlp` continues a run with every weight but the Hint MLP's frozen, scores
+    its starting point first, samples only hinted sequences, and logs the keep term."""
+    from models.train import main
+    out = tmp_path / "run"
+    base = ["--data", str(synth_root), "--out", str(out), "--batch", "2", "--hint-from", "1",
+            "--val-every", "100", "--val-samples", "2", "--log-every", "1", "--threads", "2"]
+    assert main(base + ["--steps", "2"]) == 0
+    before = torch.load(out / "last.pt", weights_only=False)["net"]
+    assert main(base + ["--steps", "5", "--train-only", "hint-mlp", "--lr", "1e-2", "--hint-mix", "0,1,1"]) == 0
+    after = torch.load(out / "last.pt", weights_only=False)
+    moved = sorted(k for k in before if not torch.equal(before[k], after["net"][k]))
+    assert moved and all(k.startswith("hint_mlp.") for k in moved), moved
+    assert after["state"]["step"] == 5 and after["state"]["train_only"] == "hint-mlp"
+    val = [json.loads(x) for x in (out / "val.jsonl").read_text().splitlines()]
+    start = [r for r in val if r.get("train_only") == "hint-mlp"]
+    assert start and start[0]["step"] == 2 and {"no_hint", "hint", "hint_partial"} <= set(start[0])
+    log = (out / "train.log").read_text()
+    assert "fresh optimiser" in log and " keep " in log
+    with pytest.raises(SystemExit, match="--hint-mix"):
+        main(base + ["--steps", "6", "--hint-mix", "0.5,0.5"])
+    with pytest.raises(SystemExit, match="--hint-from"):
+        main(["--data", str(synth_root), "--out", str(tmp_path / "fresh"), "--steps", "1", "--train-only", "hint-mlp"])
 
 
 def test_real_validation_scores_the_packaged_int8_model_and_the_manifest_says_so(synth_root, tmp_path):

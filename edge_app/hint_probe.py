@@ -1,0 +1,106 @@
+"""Does a depth model read its hints, and does it weigh them by their confidence? (issue 4)
+
+Every DVMVS keyframe (past-only sources, the runtime's rule) is predicted once without a hint
+and then with hints of known quality: the ground truth itself ("correct") and the ground truth
+`wrong_scale` times too far ("far") and too near ("near"), each at a low and a high constant
+confidence, on every pixel with valid ground truth. Wrong hints go both ways because a model
+that is biased one way on a dataset gains from a hint that is wrong the same way. The ground
+truth is the dataset's depth, nearest-sampled at the model's output size; metrics are scored at
+the ground truth's resolution as in `edge-app eval`.
+
+A model that uses hints as the paper intends gets a lower error from a correct hint than from
+none, and is hurt less by a wrong hint at low confidence than at high confidence. The map's
+hints are not used here: their quality depends on the model's own earlier predictions, which is
+what `edge-app eval model` measures.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from .depth_model import DepthModel
+from .keyframes import KeyframeBuffer, choose_sources
+from .metrics import depth_metrics, mean_metrics
+
+# confidences within what training hints carry (TSDF weights: median 0.04-0.09, 95th
+# percentile 0.4-0.54 on the training rooms)
+DEFAULT_CONFIDENCES = (0.05, 0.5)
+
+
+def _at_output(depth_hw: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
+    """Ground truth at the output grid's pixel centres (nearest), 0 where not valid."""
+    w, h = wh
+    ys = ((np.arange(h) + 0.5) * depth_hw.shape[0] / h).astype(int)
+    xs = ((np.arange(w) + 0.5) * depth_hw.shape[1] / w).astype(int)
+    d = np.nan_to_num(np.asarray(depth_hw, np.float32)[ys][:, xs])
+    return np.where(d > 0, d, 0).astype(np.float32)
+
+
+def case_names(confidences: Sequence[float] = DEFAULT_CONFIDENCES) -> list[str]:
+    return ["no hint"] + [f"{kind} @ {c:g}" for kind in ("correct", "far", "near") for c in confidences]
+
+
+def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
+                confidences: Sequence[float] = DEFAULT_CONFIDENCES, frames: Optional[int] = None,
+                progress: Optional[Callable] = None) -> dict:
+    """{"cases": {name: mean metrics}, "wrong": {confidence: mean Abs Rel of far and near},
+    "keyframes": n, ...} over the keyframes of `seq` (a
+    dataset with ground-truth depth; the first `frames` frames if given). `progress` wraps the
+    frame loop (e.g. tqdm)."""
+    if wrong_scale <= 0 or not np.isfinite(wrong_scale):
+        raise ValueError(f"wrong_scale must be a positive factor, got {wrong_scale}")
+    if not confidences or any(not 0 < c <= 1 for c in confidences):
+        raise ValueError(f"confidences must be in (0, 1], got {list(confidences)}")
+    names = case_names(confidences)
+    per: dict[str, list] = {n: [] for n in names}
+    S = model.sources
+    buf, recent = KeyframeBuffer(), []
+    n = len(seq) if frames is None else min(frames, len(seq))
+    for i in (progress(range(n), total=n, desc="hint probe") if progress else range(n)):
+        f = seq.read(i)
+        if not f.has_valid_pose or f.depth_hw is None:
+            continue
+        T = np.asarray(f.world_T_cam, np.float64)
+        is_kf = buf.is_keyframe(T)
+        if not is_kf and len(buf) >= S:
+            continue
+        prep = model.prepare(f.rgb_hw3, f.K_33)
+        feats = model.encode(prep)
+        if not is_kf:                       # pads the sources of the first keyframes, as at run time
+            recent = ([(T, feats)] + recent)[:S]
+            continue
+        src = choose_sources(T, buf.poses, S, [p for p, _ in recent])
+        pool = list(zip(buf.poses, buf.items)) + recent
+        buf.offer(i, T, feats)
+        if not src:
+            continue
+        gt_out = _at_output(f.depth_hw, model.output_wh)
+        has = (gt_out > 0).astype(np.float32)
+        hints = [(None, None)] + [(gt_out * s, has * np.float32(c))
+                                  for s in (1.0, wrong_scale, 1.0 / wrong_scale) for c in confidences]
+        for name, (hd, hc) in zip(names, hints):
+            pred = model.predict(prep, feats, [pool[k][1] for k in src], T, [pool[k][0] for k in src], hd, hc)
+            m = depth_metrics(f.depth_hw, pred)
+            if m is not None:
+                per[name].append(m)
+    if not per["no hint"]:
+        raise ValueError("no keyframe with sources and valid ground truth to probe")
+    cases = {k: mean_metrics(v) for k, v in per.items()}
+    wrong = {c: 0.5 * (cases[f"far @ {c:g}"]["abs_rel"] + cases[f"near @ {c:g}"]["abs_rel"]) for c in confidences}
+    return {"cases": cases, "wrong": wrong, "keyframes": cases["no hint"]["frames"], "wrong_scale": wrong_scale,
+            "confidences": list(confidences), "model": model.model_id}
+
+
+def format_probe_table(res: dict) -> str:
+    """One row per case: Abs Rel, its change against no hint, δ<1.25, median scale."""
+    base = res["cases"]["no hint"]["abs_rel"]
+    head = f"{'hint':16s} {'Abs Rel':>8s} {'vs none':>8s} {'δ<1.25':>7s} {'scale':>6s}"
+    lines = [f"hint response of {res['model']} on {res['keyframes']} keyframes "
+             f"(far / near = ground truth x / ÷ {res['wrong_scale']:g})", head, "-" * len(head)]
+    for name, m in res["cases"].items():
+        lines.append(f"{name:16s} {m['abs_rel']:8.4f} {100 * (m['abs_rel'] / base - 1):+7.1f}% "
+                     f"{m['a25']:7.2f} {m['scale_pred_over_gt']:6.3f}")
+    for c, v in res["wrong"].items():
+        lines.append(f"{'wrong @ ' + format(c, 'g'):16s} {v:8.4f} {100 * (v / base - 1):+7.1f}%   (mean of far and near)")
+    return "\n".join(lines)

@@ -1,0 +1,62 @@
+"""The hint probe (`edge_app.hint_probe`, `edge-app eval hints`, issue 4): how a model responds to
+hints of known quality, on a rendered room the shipped model never trained on, int8, through
+onnxruntime alone."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from edge_app.datasets import OwnSequence
+from edge_app.depth_model import DepthModel
+from edge_app.hint_probe import case_names, probe_hints
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """A room outside the training and validation seeds."""
+    from sim.scene import generate_scene
+    d = tmp_path_factory.mktemp("room") / "seq"
+    generate_scene(d, seed=27182, frames=40, size_wh=(256, 192), fps=10, progress=False)
+    return OwnSequence(d)
+
+
+@pytest.fixture(scope="module")
+def probe(room):
+    return probe_hints(room, DepthModel(precision="int8"), wrong_scale=1.25, confidences=(0.05, 0.5))
+
+
+def test_probe_predicts_the_keyframes_the_pipeline_predicts(room, probe):
+    """Its no-hint case is the pipeline's no-hint run: same keyframes, sources and model."""
+    from edge_app.model_eval import evaluate_modes
+    run = evaluate_modes(room, DepthModel(precision="int8"), ["no-hint"])[0]["mean"]
+    c = probe["cases"]
+    assert list(c) == case_names((0.05, 0.5)) and probe["keyframes"] == run["frames"] >= 5
+    assert abs(c["no hint"]["abs_rel"] - run["abs_rel"]) < 1e-4      # float noise only
+
+
+def test_hints_reach_the_model(probe):
+    """A hint 25 % too near at high confidence gives nearer depth than one 25 % too far. (Whether
+    a model *uses* hints well is what the probe measures; the shipped one does not yet: README.)"""
+    c = probe["cases"]
+    assert c["near @ 0.5"]["scale_pred_over_gt"] < c["far @ 0.5"]["scale_pred_over_gt"]
+    assert set(probe["wrong"]) == {0.05, 0.5}
+    assert probe["wrong"][0.5] == pytest.approx(0.5 * (c["far @ 0.5"]["abs_rel"] + c["near @ 0.5"]["abs_rel"]))
+
+
+def test_bad_probe_settings_name_the_problem(room):
+    model = DepthModel(precision="int8")
+    with pytest.raises(ValueError, match="wrong_scale"):
+        probe_hints(room, model, wrong_scale=0.0)
+    with pytest.raises(ValueError, match="confidences"):
+        probe_hints(room, model, confidences=(0.5, 2.0))
+
+
+def test_cli_prints_the_table_and_writes_json(room, tmp_path):
+    out = tmp_path / "probe.json"
+    r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "hints", "--dataset", str(room.path),
+                        "--frames", "16", "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "correct @ 0.5" in r.stdout and "vs none" in r.stdout
+    res = json.loads(out.read_text())
+    assert res["cases"]["no hint"]["frames"] == res["keyframes"] >= 1
