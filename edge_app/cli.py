@@ -436,11 +436,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(e.g. 7scenes_dev)")
 
     p = add(ev, "hints", cmd_eval_hints, "how the depth model responds to hints of known quality: ground "
-            "truth and ground truth too far, each at a low and a high confidence, against no hint")
+            "truth, and ground truth too far and too near, each at a low and a high confidence, against no hint")
     p.add_argument("--dataset", required=True)
     p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
     p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
-    p.add_argument("--wrong-scale", type=float, default=1.25, help="the wrong hint is the ground truth times this")
+    p.add_argument("--wrong-scale", type=float, default=1.25, help="the wrong hints are the ground truth times and divided by this")
     p.add_argument("--confidences", default="0.05,0.5", help="comma-separated hint confidences in (0, 1]")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")

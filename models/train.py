@@ -154,7 +154,7 @@ def main(argv=None) -> int:
     ap.add_argument("--val-samples", type=int, default=160)
     ap.add_argument("--real-val", type=Path, default=None,
                     help="a real dataset with ground truth (e.g. 7-Scenes dev) scored at every validation: "
-                         "no-hint metrics of the int8 model through the runtime (~1 min per validation here)")
+                         "metrics of the int8 model through the runtime in --real-val-modes (~1 min per mode here)")
     ap.add_argument("--real-val-frames", type=int, default=None, help="only the first N frames of --real-val")
     ap.add_argument("--real-val-modes", default="no-hint",
                     help="comma-separated `edge-app eval model` modes scored on --real-val (e.g. no-hint,incremental)")
@@ -183,6 +183,8 @@ def main(argv=None) -> int:
     bad = sorted(set(real_val_modes) - {"no-hint", "incremental", "revisit", "offline"})
     if bad or not real_val_modes:
         raise SystemExit(f"--real-val-modes: unknown mode(s) {bad or a.real_val_modes!r}")
+    if not 0.0 <= a.truth_hints <= 1.0:
+        raise SystemExit(f"--truth-hints: a share in [0, 1], got {a.truth_hints}")
 
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -221,6 +223,7 @@ def main(argv=None) -> int:
                 f"fresh optimiser, {a.warmup}-step warm-up")
             state.update(train_only=a.train_only, warm_from=state["step"], warmup=a.warmup, pos=0,
                          validate_start=True)
+            state.pop("hint_mlp_anchor", None)      # a new fine-tune holds the weights it starts from
         log(f"resumed {ck} at step {state['step']}")
     state["train_only"] = a.train_only
     keep_anchor = None

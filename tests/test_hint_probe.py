@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from edge_app.datasets import OwnSequence
+from tests.conftest import render_room
 from edge_app.depth_model import DepthModel
 from edge_app.hint_probe import case_names, probe_hints
 
@@ -15,10 +15,7 @@ from edge_app.hint_probe import case_names, probe_hints
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
     """A room outside the training and validation seeds."""
-    from sim.scene import generate_scene
-    d = tmp_path_factory.mktemp("room") / "seq"
-    generate_scene(d, seed=27182, frames=40, size_wh=(256, 192), fps=10, progress=False)
-    return OwnSequence(d)
+    return render_room(tmp_path_factory, 27182)
 
 
 @pytest.fixture(scope="module")

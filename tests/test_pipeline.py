@@ -15,15 +15,13 @@ from edge_app.map_store import MapStore
 from edge_app.metrics import DEPTH_KEYS
 from edge_app.pipeline import DepthPipeline
 from edge_app.run import run_session
+from tests.conftest import render_room
 
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
     """40 frames of a room the model never trained on (seed outside the training/validation sets)."""
-    from sim.scene import generate_scene
-    d = tmp_path_factory.mktemp("room") / "seq"
-    generate_scene(d, seed=31337, frames=40, size_wh=(256, 192), fps=10, progress=False)
-    return OwnSequence(d)
+    return render_room(tmp_path_factory, 31337)
 
 
 @pytest.fixture(scope="module")

@@ -143,6 +143,8 @@ def test_hint_mlp_fine_tune_moves_only_the_hint_mlp(synth_root, tmp_path):
     assert "fresh optimiser" in log and " keep " in log
     with pytest.raises(SystemExit, match="--hint-mix"):
         main(base + ["--steps", "6", "--hint-mix", "0.5,0.5"])
+    with pytest.raises(SystemExit, match="--truth-hints"):
+        main(base + ["--steps", "6", "--truth-hints", "1.5"])
     with pytest.raises(SystemExit, match="--hint-from"):
         main(["--data", str(synth_root), "--out", str(tmp_path / "fresh"), "--steps", "1", "--train-only", "hint-mlp"])
 
