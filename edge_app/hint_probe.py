@@ -21,7 +21,7 @@ import numpy as np
 
 from .depth_model import DepthModel
 from .keyframes import KeyframeBuffer, choose_sources
-from .metrics import depth_metrics, mean_metrics
+from .metrics import depth_metrics, mean_metrics, sample_at_size
 
 # confidences within what training hints carry (TSDF weights: median 0.04-0.09, 95th
 # percentile 0.4-0.54 on the training rooms)
@@ -29,11 +29,8 @@ DEFAULT_CONFIDENCES = (0.05, 0.5)
 
 
 def _at_output(depth_hw: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
-    """Ground truth at the output grid's pixel centres (nearest), 0 where not valid."""
-    w, h = wh
-    ys = ((np.arange(h) + 0.5) * depth_hw.shape[0] / h).astype(int)
-    xs = ((np.arange(w) + 0.5) * depth_hw.shape[1] / w).astype(int)
-    d = np.nan_to_num(np.asarray(depth_hw, np.float32)[ys][:, xs])
+    """Ground truth at the output size, 0 where not valid."""
+    d = np.nan_to_num(sample_at_size(depth_hw, wh))
     return np.where(d > 0, d, 0).astype(np.float32)
 
 

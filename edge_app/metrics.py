@@ -46,6 +46,15 @@ def resize_nearest(pred_hw: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(p, (w, h), interpolation=cv2.INTER_NEAREST)
 
 
+def sample_at_size(depth_hw: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
+    """`depth_hw` nearest-sampled at the pixel centres of a `size_wh` grid (the convention the
+    training targets and hints at the model's output size use), float32."""
+    w, h = size_wh
+    ys = ((np.arange(h) + 0.5) * depth_hw.shape[0] / h).astype(int)
+    xs = ((np.arange(w) + 0.5) * depth_hw.shape[1] / w).astype(int)
+    return np.asarray(depth_hw, np.float32)[ys][:, xs]
+
+
 def depth_metrics(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5,
                   max_depth: float = 10.0) -> Optional[dict]:
     """Depth metrics of one frame, or None when the ground truth has no valid pixel.

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from edge_app.datasets import open_sequence
 from edge_app.frame import scale_K
 from edge_app.keyframes import KeyframeBuffer, choose_sources
+from edge_app.metrics import sample_at_size
 
 # input normalisation, shared with the runtime through the manifest
 RGB_MEAN = (0.45, 0.45, 0.45)
@@ -64,12 +65,7 @@ def load_sequence(path, image_wh=(256, 192), progress: bool = False) -> TrainSeq
             continue
         size = f.size_wh
         rgb = f.rgb_hw3 if size == (W, H) else cv2.resize(f.rgb_hw3, (W, H), interpolation=cv2.INTER_AREA)
-        d = f.depth_hw.astype(np.float32)
-        if d.shape[::-1] != (W // 2, H // 2):
-            # nearest at the pixel centres of the output grid (the metrics' convention)
-            ys = ((np.arange(H // 2) + 0.5) * d.shape[0] / (H // 2)).astype(int)
-            xs = ((np.arange(W // 2) + 0.5) * d.shape[1] / (W // 2)).astype(int)
-            d = d[ys][:, xs]
+        d = sample_at_size(f.depth_hw, (W // 2, H // 2))
         rgbs.append(rgb)
         depths.append(np.nan_to_num(d))
         Ks.append(scale_K(f.K_33, size, (W, H)))

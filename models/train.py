@@ -25,6 +25,7 @@ metrics on held-out seeds every `--val-every` steps, appended to `OUT/val.jsonl`
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -66,6 +67,7 @@ def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, 
     """Mean metrics over the fixed validation samples, without hints, with full-TSDF hints
     ("hint") and with the TSDF of the frames before each one ("hint_partial"); hinted kinds
     only once the validation sequences have hints."""
+    was_training = net.training
     net.eval()
     res = {}
     for kind in kinds:
@@ -80,7 +82,7 @@ def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, 
         n = sum(a for a, _ in acc)
         res[{HINT_NONE: "no_hint", HINT_FULL: "hint", HINT_PARTIAL: "hint_partial"}[kind]] = {
             k: sum(a * m[k] for a, m in acc) / n for k in acc[0][1]}
-    net.train()
+    net.train(was_training)
     return res
 
 
@@ -92,7 +94,6 @@ def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=Non
     Why: on 2026-12-17 synthetic validation improved (.089 -> .064) while 7-Scenes got much
     worse (.188 -> .273); a run has to see real data to know which checkpoint to keep. That is
     model selection on that dataset, and `models.package` records it in the manifest."""
-    import copy
     import tempfile
 
     from edge_app.datasets import open_sequence
@@ -221,8 +222,7 @@ def main(argv=None) -> int:
             # another parameter set from here on: a fresh optimiser, warmed up again
             log(f"training {a.train_only} from step {state['step']} (was {state.get('train_only', 'all')}): "
                 f"fresh optimiser, {a.warmup}-step warm-up")
-            state.update(train_only=a.train_only, warm_from=state["step"], warmup=a.warmup, pos=0,
-                         validate_start=True)
+            state.update(warm_from=state["step"], warmup=a.warmup, pos=0, validate_start=True)
             state.pop("hint_mlp_anchor", None)      # a new fine-tune holds the weights it starts from
         log(f"resumed {ck} at step {state['step']}")
     state["train_only"] = a.train_only
@@ -233,7 +233,6 @@ def main(argv=None) -> int:
                              f"(the run is at step {state['step']})")
         # the Hint MLP as it was when this mode started: its no-hint output is held there
         state.setdefault("hint_mlp_anchor", {k: v.detach().clone() for k, v in net.hint_mlp.state_dict().items()})
-        import copy
         keep_anchor = copy.deepcopy(net.hint_mlp)
         keep_anchor.load_state_dict(state["hint_mlp_anchor"])
         keep_anchor.requires_grad_(False)
@@ -300,8 +299,7 @@ def main(argv=None) -> int:
 
     def run_validation():
         t0 = time.perf_counter()
-        res = validate(net, val, dev, a.batch)
-        train_mode()
+        res = validate(net, val, dev, a.batch)       # leaves the network in the mode it found
         if a.real_val is not None:
             res.update(real_validation(net, a.real_val, train_seqs[:2], a.real_val_frames, real_val_modes))
         rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
