@@ -20,7 +20,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .depth_model import DepthModel
-from .keyframes import KeyframeBuffer, choose_sources
+from .keyframes import KeyframeBuffer
 from .metrics import depth_metrics, mean_metrics, sample_at_size
 
 # confidences within what training hints carry (TSDF weights: median 0.04-0.09, 95th
@@ -52,7 +52,7 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
     names = case_names(confidences)
     per: dict[str, list] = {n: [] for n in names}
     S = model.sources
-    buf, recent = KeyframeBuffer(), []
+    buf = KeyframeBuffer()
     n = len(seq) if frames is None else min(frames, len(seq))
     for i in (progress(range(n), total=n, desc="hint probe") if progress else range(n)):
         f = seq.read(i)
@@ -60,24 +60,23 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
             continue
         T = np.asarray(f.world_T_cam, np.float64)
         is_kf = buf.is_keyframe(T)
-        if not is_kf and len(buf) >= S:
+        if not is_kf and not buf.needs_padding(S):
             continue
         prep = model.prepare(f.rgb_hw3, f.K_33)
         feats = model.encode(prep)
         if not is_kf:                       # pads the sources of the first keyframes, as at run time
-            recent = ([(T, feats)] + recent)[:S]
+            buf.pad(T, feats, S)
             continue
-        src = choose_sources(T, buf.poses, S, [p for p, _ in recent])
-        pool = list(zip(buf.poses, buf.items)) + recent
-        buf.offer(i, T, feats)
-        if not src:
+        sources = buf.take(i, T, feats, S)
+        if not sources:
             continue
+        src_poses, src_feats = [p for p, _ in sources], [x for _, x in sources]
         gt_out = _at_output(f.depth_hw, model.output_wh)
         has = (gt_out > 0).astype(np.float32)
         hints = [(None, None)] + [(gt_out * s, has * np.float32(c))
                                   for s in (1.0, wrong_scale, 1.0 / wrong_scale) for c in confidences]
         for name, (hd, hc) in zip(names, hints):
-            pred = model.predict(prep, feats, [pool[k][1] for k in src], T, [pool[k][0] for k in src], hd, hc)
+            pred = model.predict(prep, feats, src_feats, T, src_poses, hd, hc)
             m = depth_metrics(f.depth_hw, pred)
             if m is not None:
                 per[name].append(m)

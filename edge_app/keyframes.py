@@ -56,7 +56,11 @@ def choose_sources(cur_T: np.ndarray, keyframe_poses: list, n: int, padding_pose
 class KeyframeBuffer:
     """The last `size` keyframes (with whatever the caller caches per keyframe, e.g. encoder
     features). `offer` decides whether a posed frame becomes a keyframe; `lost` counts frames
-    without a valid pose and clears the buffer after `clear_after` of them in a row."""
+    without a valid pose and clears the buffer after `clear_after` of them in a row.
+
+    While there are fewer keyframes than a frame needs sources, the frames between them are kept
+    (`pad`, newest first) and `take` fills the sources up with them: the runtime's rule, shared
+    by the pipeline and the hint probe so both predict the same keyframes from the same frames."""
     size: int = BUFFER_SIZE
     threshold: float = KEYFRAME_DISTANCE
     clear_after: int = LOSS_CLEAR_FRAMES
@@ -65,6 +69,7 @@ class KeyframeBuffer:
     ids: list = field(default_factory=list)
     lost_run: int = 0
     cleared: int = 0
+    padding: list = field(default_factory=list)     # (pose, item) of recent non-keyframes, newest first
 
     def is_keyframe(self, world_T_cam: np.ndarray) -> bool:
         return not self.poses or pose_distance(self.poses[-1], world_T_cam)[0] >= self.threshold
@@ -88,10 +93,28 @@ class KeyframeBuffer:
         if len(self.poses) > self.size:
             del self.poses[0], self.items[0], self.ids[0]
 
+    def needs_padding(self, n: int) -> bool:
+        """Fewer than `n` keyframes so far: a non-keyframe is worth keeping (`pad`) as a source."""
+        return len(self.poses) < n
+
+    def pad(self, world_T_cam: np.ndarray, item: Any, n: int) -> None:
+        """Keep a non-keyframe (the `n` latest) to pad the sources of the first keyframes."""
+        self.padding = ([(np.asarray(world_T_cam, np.float64), item)] + self.padding)[:n]
+
+    def take(self, frame_id: Any, world_T_cam: np.ndarray, item: Any, n: int) -> list[tuple[np.ndarray, Any]]:
+        """A keyframe arrives: the (pose, item) of its `n` sources (`choose_sources` over the
+        buffer, padded with the kept non-keyframes; [] when there is nothing before it), then it
+        joins the buffer."""
+        src = choose_sources(world_T_cam, self.poses, n, [p for p, _ in self.padding])
+        pool = list(zip(self.poses, self.items)) + self.padding
+        self.offer(frame_id, world_T_cam, item)
+        return [pool[i] for i in src]
+
     def lost(self) -> None:
         self.lost_run += 1
         if self.lost_run == self.clear_after and self.poses:
             self.poses.clear(), self.items.clear(), self.ids.clear()
+            self.padding.clear()
             self.cleared += 1
 
     def sources(self, world_T_cam: np.ndarray, n: int, exclude_last: bool = False) -> list[int]:

@@ -29,7 +29,7 @@ import numpy as np
 
 from .depth_model import DepthModel, Prepared
 from .frame import Frame
-from .keyframes import KeyframeBuffer, choose_sources, source_penalty
+from .keyframes import KeyframeBuffer, source_penalty
 from .tsdf_map import TsdfMap
 
 MODES = ("incremental", "revisit", "offline", "no-hint")
@@ -103,7 +103,6 @@ class DepthPipeline:
         self.mode = mode
         self.tsdf = tsdf if tsdf is not None else TsdfMap()
         self.buffer = KeyframeBuffer()
-        self.recent: list[tuple[np.ndarray, np.ndarray]] = []   # (pose, feats) of recent non-keyframes
         self.stats = PipelineStats()
         self.keep_keyframes = keep_keyframes
         self.kept: list[_KF] = []
@@ -141,7 +140,6 @@ class DepthPipeline:
             self.buffer.lost()
             if self.buffer.cleared != before:
                 st.buffer_cleared += 1
-                self.recent.clear()
             return None
         t: dict = {}
         T = np.asarray(frame.world_T_cam, np.float64)
@@ -150,9 +148,8 @@ class DepthPipeline:
         t0 = time.perf_counter()
         self.buffer.tracking()
         is_kf = self.buffer.is_keyframe(T)
-        need_padding = len(self.buffer) < self.model.sources
         t["keyframe"] = (time.perf_counter() - t0) * 1000
-        if not is_kf and not need_padding:
+        if not is_kf and not self.buffer.needs_padding(self.model.sources):
             return None
         t0 = time.perf_counter()
         prep = self.model.prepare(frame.rgb_hw3, frame.K_33)
@@ -160,22 +157,20 @@ class DepthPipeline:
         t["encoder"] = (time.perf_counter() - t0) * 1000
         st.add_time("encoder", t["encoder"])        # every encode counts, padding frames too
         if not is_kf:                   # only kept to pad the sources of the first keyframes
-            self.recent = ([(T, feats)] + self.recent)[:self.model.sources]
+            self.buffer.pad(T, feats, self.model.sources)
             return None
         st.keyframes += 1
         t0 = time.perf_counter()
-        src = choose_sources(T, self.buffer.poses, self.model.sources, [p for p, _ in self.recent])
-        pool = list(zip(self.buffer.poses, self.buffer.items)) + self.recent
-        self.buffer.offer(frame.frame_id, T, feats)
+        sources = self.buffer.take(frame.frame_id, T, feats, self.model.sources)
         if self.keep_keyframes:
             self.kept.append(_KF(frame.frame_id, T, prep, feats))
         t["keyframe"] += (time.perf_counter() - t0) * 1000
         if self.landmarks is not None:          # every keyframe, also one without sources yet
             self._observe_features(frame, T, t)
-        if not src:
+        if not sources:
             st.no_sources += 1
             return None
-        src_feats, src_poses = [pool[i][1] for i in src], [pool[i][0] for i in src]
+        src_poses, src_feats = [p for p, _ in sources], [x for _, x in sources]
         kf = self._predict(frame.frame_id, prep, feats, T, src_feats, src_poses,
                            hint=self.mode != "no-hint" and self.map_T_session is not None,
                            min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed

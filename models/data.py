@@ -151,11 +151,23 @@ class TrainSet(torch.utils.data.Dataset):
     stays consistent); `camera_augment` adds blur and pixel noise (`_jitter`; off by default:
     the only run with it, restarted from the shipped model, got worse, see the README).
     truth_hint_p: the share of hinted samples whose hint depth is replaced by `truth_hint`
-    (off by default; the paper trains on the network's own hints only)."""
+    (off by default; the paper trains on the network's own hints only).
+    scale_range: (lo, hi) or None; with `augment`, each sample's world is scaled by s,
+    log-uniform in [lo, hi]: depths, hint depths and camera positions times s, images unchanged.
+    That is the same scene built s times larger, seen through the same images, so it is exactly
+    consistent. Why: a network that can read absolute depth from the rooms' look (object sizes,
+    the renderer's camera heights and distances) falls back on that prior where the cost volume
+    is weak; on a scaled world only the poses (the cost volume) carry the scale. The generator's
+    views have a median depth of 2.5 m (room medians 2.1-3.0 m), handheld captures of
+    counters and furniture often less (ICL-NUIM living room: 1.8 m). Off by default."""
 
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
                  hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None,
-                 camera_augment: bool = False, truth_hint_p: float = 0.0):
+                 camera_augment: bool = False, truth_hint_p: float = 0.0,
+                 scale_range: Optional[tuple[float, float]] = None):
+        if scale_range is not None and not (0 < scale_range[0] <= scale_range[1]):
+            raise ValueError(f"scale_range: want 0 < lo <= hi, got {scale_range}")
+        self.scale_range = scale_range
         self.seqs = seqs
         self.S = n_sources
         self.augment = augment
@@ -199,6 +211,12 @@ class TrainSet(torch.utils.data.Dataset):
                 hint_d, hint_c = hint_d[:, ::-1], hint_c[:, ::-1]
                 K[0, 2] = W - 1 - K[0, 2]
                 poses = FLIP_44 @ poses @ FLIP_44
+            if self.scale_range is not None:
+                lo, hi = self.scale_range
+                scale = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+                depth = depth * np.float32(scale)
+                hint_d = hint_d * np.float32(scale)
+                poses[:, :3, 3] *= scale
         Kh = scale_K(K, (rgb[0].shape[1], rgb[0].shape[0]), (depth.shape[2], depth.shape[1]))
         f32 = np.float32
         return {"cur_rgb": torch.from_numpy(normalise_rgb(rgb[0])),

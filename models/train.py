@@ -151,6 +151,9 @@ def main(argv=None) -> int:
                          "learns little from them. Idempotent across resumes")
     ap.add_argument("--camera-augment", action="store_true",
                     help="also blur and pixel noise (models.data._jitter); experimental, off by default")
+    ap.add_argument("--scale-augment", default=None, metavar="LO,HI",
+                    help="scale each training sample's world by a log-uniform factor in [LO, HI] (depths, "
+                         "hints and camera positions; images unchanged), e.g. 0.6,1.2; off by default")
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-samples", type=int, default=160)
     ap.add_argument("--real-val", type=Path, default=None,
@@ -184,6 +187,14 @@ def main(argv=None) -> int:
     bad = sorted(set(real_val_modes) - {"no-hint", "incremental", "revisit", "offline"})
     if bad or not real_val_modes:
         raise SystemExit(f"--real-val-modes: unknown mode(s) {bad or a.real_val_modes!r}")
+    scale_range = None
+    if a.scale_augment is not None:
+        try:
+            scale_range = tuple(float(x) for x in a.scale_augment.split(","))
+        except ValueError:
+            scale_range = ()
+        if len(scale_range) != 2 or not (0 < scale_range[0] <= scale_range[1] < math.inf):
+            raise SystemExit(f"--scale-augment: want 'LO,HI' with 0 < LO <= HI, got {a.scale_augment!r}")
     if not 0.0 <= a.truth_hints <= 1.0:
         raise SystemExit(f"--truth-hints: a share in [0, 1], got {a.truth_hints}")
 
@@ -256,7 +267,7 @@ def main(argv=None) -> int:
         log(f"extra: {p} ({len(train_seqs[-1])} frames)")
     val_seqs = load_split(a.data, "val", cfg.image_wh, log)
     train = TrainSet(train_seqs, cfg.sources, augment=True, seed=a.seed, camera_augment=a.camera_augment,
-                     truth_hint_p=a.truth_hints)
+                     truth_hint_p=a.truth_hints, scale_range=scale_range)
     val_all = TrainSet(val_seqs, cfg.sources, augment=False)
     pick = np.linspace(0, len(val_all) - 1, min(a.val_samples, len(val_all))).astype(int)
     val = TrainSet(val_seqs, cfg.sources, augment=False, samples=[val_all.items[i] for i in pick])

@@ -56,6 +56,26 @@ def test_sources_prefer_15cm_baseline_and_pad():
     assert choose_sources(cur, [], 2) == []
 
 
+def test_take_pads_the_first_keyframes_with_recent_frames():
+    """What the pipeline and the hint probe share: the first keyframe has no sources; the next
+    ones get the buffer's keyframes padded with the kept non-keyframes (newest first, at most n);
+    once there are n keyframes, none are needed; a cleared buffer forgets them too."""
+    buf, n = KeyframeBuffer(), 2
+    assert buf.take(0, _T(), "kf0", n) == []
+    assert buf.needs_padding(n)
+    for i, x in enumerate((0.02, 0.04, 0.06), start=1):
+        buf.pad(_T((x, 0, 0)), f"pad{i}", n)
+    assert [it for _, it in buf.padding] == ["pad3", "pad2"]
+    got = buf.take(4, _T((0.1, 0, 0)), "kf1", n)
+    assert [it for _, it in got] == ["kf0", "pad3"] and np.allclose(got[1][0], _T((0.06, 0, 0)))
+    assert not buf.needs_padding(n)
+    got = buf.take(5, _T((0.25, 0, 0)), "kf2", n)
+    assert sorted(it for _, it in got) == ["kf0", "kf1"]
+    for _ in range(buf.clear_after):
+        buf.lost()
+    assert len(buf) == 0 and buf.padding == [] and buf.needs_padding(n)
+
+
 def test_dev_keyframes_match_the_published_split(seven_scenes_path):
     """The DVMVS rule on the 7-Scenes dev poses picks the keyframes listed in the data README
     (the published DoubleTake test split for this sequence)."""

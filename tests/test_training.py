@@ -59,6 +59,44 @@ def test_flip_keeps_geometry_consistent(synth_root):
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3)) and np.isclose(np.linalg.det(T[:3, :3]), 1)
 
 
+def test_scale_augment_scales_the_whole_world_and_keeps_it_consistent(synth_root, tmp_path):
+    """--scale-augment: the same sample as without it (same images, jitter and flip), with its
+    depths, hint and camera positions all times one factor s in the range; the scaled source
+    depth still warps onto the scaled current depth."""
+    seq = load_sequence(synth_root / "scene_01000")
+    N, h, w = seq.depth.shape
+    seq.hints = {HINT_FULL: (np.full((N, h, w), 2, np.float16), np.full((N, h, w), 0.5, np.float16))}
+    plain = TrainSet([seq], 4, augment=True, seed=5, hint_mix=(0.5, 0.5, 0.0))
+    scaled = TrainSet([seq], 4, augment=True, seed=5, hint_mix=(0.5, 0.5, 0.0), scale_range=(0.5, 2.0))
+    factors = []
+    for k in range(len(plain)):
+        a, b = plain[k], scaled[k]
+        assert torch.equal(a["cur_rgb"], b["cur_rgb"]) and torch.equal(a["src_rgb"], b["src_rgb"])
+        assert a["hint_kind"] == b["hint_kind"]
+        m = a["gt"] > 0
+        s = float((b["gt"][m] / a["gt"][m]).median())
+        assert 0.5 <= s <= 2.0
+        assert torch.allclose(b["gt"], a["gt"] * s, rtol=1e-5) and torch.allclose(b["src_gt"], a["src_gt"] * s, rtol=1e-5)
+        assert torch.allclose(b["hint_depth"], a["hint_depth"] * s, rtol=1e-5)
+        assert torch.equal(b["hint_conf"], a["hint_conf"])
+        assert torch.allclose(b["world_T_src"][..., :3, 3], a["world_T_src"][..., :3, 3] * s, rtol=1e-5, atol=1e-6)
+        assert torch.equal(b["world_T_cur"][:3, :3], a["world_T_cur"][:3, :3])
+        K = b["K_out"].numpy().astype(np.float64)
+        gt, src_gt = b["gt"][0].numpy(), b["src_gt"][0, 0].numpy()
+        warped = warp_depth(src_gt, K, b["world_T_src"].numpy()[0].astype(np.float64), K,
+                            b["world_T_cur"].numpy().astype(np.float64), (gt.shape[1], gt.shape[0]))
+        both = (warped > 0) & (gt > 0)
+        assert np.median(np.abs(warped[both] - gt[both]) / gt[both]) < 0.01
+        factors.append(s)
+    assert max(factors) / min(factors) > 1.5          # the factor varies from sample to sample
+    with pytest.raises(ValueError, match="scale_range"):
+        TrainSet([seq], 4, scale_range=(1.2, 0.8))
+    from models.train import main
+    for bad in ("1.2,0.8", "0.8", "0,1", "a,b"):
+        with pytest.raises(SystemExit, match="--scale-augment"):
+            main(["--data", str(synth_root), "--out", str(tmp_path / "run"), "--scale-augment", bad])
+
+
 def test_hint_mix_and_missing_hints(synth_root):
     seq = load_sequence(synth_root / "scene_01001")
     ds = TrainSet([seq], 4, augment=False, hint_mix=(0.0, 0.5, 0.5))
