@@ -67,7 +67,7 @@ def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, 
     """Mean metrics over the fixed validation samples, without hints, with full-TSDF hints
     ("hint") and with the TSDF of the frames before each one ("hint_partial"); hinted kinds
     only once the validation sequences have hints."""
-    was_training = net.training
+    modes = {m: m.training for m in net.modules()}     # per module: frozen norms stay frozen
     net.eval()
     res = {}
     for kind in kinds:
@@ -82,7 +82,8 @@ def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, 
         n = sum(a for a, _ in acc)
         res[{HINT_NONE: "no_hint", HINT_FULL: "hint", HINT_PARTIAL: "hint_partial"}[kind]] = {
             k: sum(a * m[k] for a, m in acc) / n for k in acc[0][1]}
-    net.train(was_training)
+    for m, training in modes.items():
+        m.train(training)
     return res
 
 
@@ -154,6 +155,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scale-augment", default=None, metavar="LO,HI",
                     help="scale each training sample's world by a log-uniform factor in [LO, HI] (depths, "
                          "hints and camera positions; images unchanged), e.g. 0.6,1.2; off by default")
+    ap.add_argument("--freeze-norms", action="store_true",
+                    help="keep every BatchNorm in eval mode (its running statistics, not the batch's; "
+                         "statistics not updated; scale and shift still train), for fine-tuning")
     ap.add_argument("--val-every", type=int, default=1000)
     ap.add_argument("--val-samples", type=int, default=160)
     ap.add_argument("--real-val", type=Path, default=None,
@@ -251,8 +255,18 @@ def main(argv=None) -> int:
         net.hint_mlp.register_forward_hook(lambda m, inp, out: hint_io.update(x=inp[0], y=out))
 
     def train_mode():
-        """Frozen parts stay in eval mode (their norms use the running statistics)."""
-        net.eval() if hint_only else net.train()
+        """Frozen parts stay in eval mode (their norms use the running statistics). Why
+        `--freeze-norms`: the image encoder's BatchNorms see batches of 4 frames; on 2026-12-17 a
+        restart from the shipped model with batch statistics gained on the synthetic rooms in 222
+        steps (.089 -> .062) and lost on every 7-Scenes keyframe (.187 -> .247)."""
+        if hint_only:
+            net.eval()
+            return
+        net.train()
+        if a.freeze_norms:
+            for m in net.modules():
+                if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                    m.eval()
 
     if a.real_val is not None:
         from edge_app.datasets import open_sequence

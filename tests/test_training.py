@@ -160,6 +160,28 @@ def test_training_run_hint_stage_validation_and_resume(synth_root, tmp_path):
     assert "resumed" in log and "samples/s" in log and "ETA" in log
 
 
+def test_freeze_norms_keeps_the_batchnorm_statistics_through_training_and_validation(synth_root, tmp_path):
+    """`--freeze-norms`: the weights train but every BatchNorm's running statistics stay as they
+    were, also after a validation in between (which must not put the norms back in train mode);
+    without it the same steps move them."""
+    from models.train import main
+    out = tmp_path / "run"
+    base = ["--data", str(synth_root), "--out", str(out), "--batch", "2", "--val-samples", "2",
+            "--log-every", "1", "--threads", "2"]
+    stats = lambda net: {k: v.clone() for k, v in net.items() if "running_" in k}   # noqa: E731
+    assert main(base + ["--steps", "2", "--val-every", "100"]) == 0
+    first = torch.load(out / "last.pt", weights_only=False)["net"]
+    assert main(base + ["--steps", "3", "--val-every", "100"]) == 0
+    plain = torch.load(out / "last.pt", weights_only=False)["net"]
+    assert any(not torch.equal(v, plain[k]) for k, v in stats(first).items())       # the control moves
+    assert main(base + ["--steps", "6", "--val-every", "4", "--freeze-norms"]) == 0
+    frozen = torch.load(out / "last.pt", weights_only=False)
+    assert frozen["state"]["step"] == 6
+    assert all(torch.equal(v, frozen["net"][k]) for k, v in stats(plain).items())
+    assert not torch.equal(plain["heads.3.weight"], frozen["net"]["heads.3.weight"])
+    assert not torch.equal(plain["image.stages.0.n1.weight"], frozen["net"]["image.stages.0.n1.weight"])
+
+
 def test_hint_mlp_fine_tune_moves_only_the_hint_mlp(synth_root, tmp_path):
     """`--train-only hint-mlp` continues a run with every weight but the Hint MLP's frozen, scores
     its starting point first, samples only hinted sequences, and logs the keep term."""
