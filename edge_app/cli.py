@@ -223,6 +223,16 @@ def cmd_eval_hints(args) -> int:
     return 0
 
 
+def cmd_eval_consistency(args) -> int:
+    from .consistency import check_consistency, format_consistency_table
+    from .datasets import open_sequence
+    res = check_consistency(open_sequence(args.dataset), n_sources=args.sources, frames=args.frames,
+                            progress=None if args.quiet else _progress)
+    print(format_consistency_table(res))
+    _write_json(args.json, {"dataset": str(args.dataset), **res})
+    return 0
+
+
 def cmd_eval_revisit(args) -> int:
     from .datasets import open_sequence
     from .depth_model import DepthModel
@@ -444,6 +454,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--confidences", default="0.05,0.5", help="comma-separated hint confidences in (0, 1]")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+    p.add_argument("--json", default=None)
+
+    p = add(ev, "consistency", cmd_eval_consistency, "do the poses, images and ground-truth depth agree? per "
+            "keyframe and runtime source, the depth scale at which the images match best (1 where they "
+            "agree); flags keyframes where a correct multi-view estimate must differ from the ground truth")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--sources", type=int, default=4, help="sources per keyframe (the edge model's 4)")
+    p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--json", default=None)
 
     p = add(ev, "revisit", cmd_eval_revisit, "first visit on frames before --split builds a map; the rest is "

@@ -1,0 +1,72 @@
+"""The data-consistency check (`edge_app.consistency`, `edge-app eval consistency`): at which depth
+scale do a dataset's images agree with its ground truth and poses?"""
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import render_room
+from edge_app.consistency import check_consistency
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """A rendered room: images, depth and poses agree by construction."""
+    return render_room(tmp_path_factory, 31337, frames=30)
+
+
+class _ScaledPoses:
+    """The room with every camera position times `s`: the images now agree with depth x s."""
+
+    def __init__(self, seq, s: float):
+        self.seq, self.s = seq, s
+
+    def __len__(self):
+        return len(self.seq)
+
+    def read(self, i):
+        f = self.seq.read(i)
+        T = np.array(f.world_T_cam, np.float64)
+        T[:3, 3] *= self.s
+        return dataclasses.replace(f, world_T_cam=T)
+
+
+def test_a_rendered_room_agrees_with_itself(room):
+    res = check_consistency(room)
+    assert len(res["keyframes"]) >= 5 and res["flagged"] == []
+    for r in res["keyframes"]:
+        assert abs(np.log(r["best_scale"])) < np.log(1.05), r
+        assert all(s["ncc_at_1"] > 0.8 for s in r["sources"]), r
+
+
+def test_poses_at_the_wrong_scale_are_found_and_flagged(room):
+    res = check_consistency(_ScaledPoses(room, 1.3))
+    scales = [r["best_scale"] for r in res["keyframes"]]
+    assert abs(np.log(np.median(scales) / 1.3)) < np.log(1.05), scales
+    assert len(res["flagged"]) >= 0.8 * len(res["keyframes"])
+    with pytest.raises(ValueError, match="scales"):
+        check_consistency(room, scales=(1.1, 1.2, 1.3))
+
+
+def test_cli_prints_the_table_and_writes_json(room, tmp_path):
+    out = tmp_path / "c.json"
+    r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "consistency", "--dataset", str(room.path),
+                        "--frames", "16", "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "keyframes flagged" in r.stdout
+    res = json.loads(out.read_text())
+    assert res["keyframes"] and {"best_scale", "flagged", "sources"} <= set(res["keyframes"][0])
+
+
+def test_7scenes_dev_keyframes_whose_images_disagree_with_their_poses(seven_scenes_path):
+    """Measured 2026-12-17: on 4 of the 15 dev keyframes the sources agree on a depth 1.18-1.34x
+    the ground truth; the shipped model predicts 1.11-1.44x too far on those same frames."""
+    from edge_app.datasets import open_sequence
+    res = check_consistency(open_sequence(seven_scenes_path))
+    assert len(res["keyframes"]) == 15
+    assert res["flagged"] == [131, 142, 183, 193]
+    by_id = {r["frame_id"]: r["best_scale"] for r in res["keyframes"]}
+    assert all(by_id[k] > 1.15 for k in res["flagged"])
