@@ -68,8 +68,10 @@ def match_scores(cur_grey_hw: np.ndarray, src_grey_hw: np.ndarray, depth_hw: np.
 def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT_SCALES,
                       frames: Optional[int] = None, progress: Optional[Callable] = None) -> dict:
     """{"keyframes": [{frame_id, best_scale (median over sources), flagged, sources: [{frame_id,
-    baseline_m, best_scale, ncc_at_1, ncc_best}]}], "flagged": [frame_id, ...], ...} for a dataset
-    with ground-truth depth (the first `frames` frames if given)."""
+    baseline_m, best_scale, ncc_at_1, ncc_best}]}], "flagged": [frame_id, ...], "geometry_abs_rel",
+    ...} for a dataset with ground-truth depth (the first `frames` frames if given).
+    geometry_abs_rel = mean |best_scale - 1|: the Abs Rel of the ground truth scaled per keyframe
+    to what its images agree on."""
     scales = np.asarray(scales, np.float64)
     if scales.ndim != 1 or len(scales) < 3 or (scales <= 0).any() or not (scales.min() < 1 < scales.max()):
         raise ValueError("scales must be at least three positive factors on both sides of 1")
@@ -116,7 +118,11 @@ def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT
                      "flagged": bool(abs(np.log(best)) > np.log(FLAG_RATIO)), "sources": per_src})
     if not rows:
         raise ValueError("no keyframe with sources and valid ground truth to check")
+    # Abs Rel of the ground truth times each keyframe's best scale: what an estimate that is exact
+    # up to the depth its images agree on would score
+    geometry_abs_rel = float(np.mean([abs(r["best_scale"] - 1.0) for r in rows]))
     return {"keyframes": rows, "flagged": [r["frame_id"] for r in rows if r["flagged"]],
+            "geometry_abs_rel": geometry_abs_rel,
             "scale_range": [float(scales.min()), float(scales.max())], "flag_ratio": FLAG_RATIO}
 
 
@@ -131,4 +137,6 @@ def format_consistency_table(res: dict) -> str:
                         f"{s['ncc_at_1']:.2f}/{s['ncc_best']:.2f}" for s in r["sources"])
         lines.append(f"{str(r['frame_id']):>8s} {r['best_scale']:6.2f}{' *' if r['flagged'] else '  '} {src}")
     lines.append(f"{len(res['flagged'])} of {len(res['keyframes'])} keyframes flagged: {res['flagged']}")
+    lines.append(f"Abs Rel of the ground truth x each keyframe's best scale (an estimate exact up to what its "
+                 f"images agree on): {res['geometry_abs_rel']:.4f}")
     return "\n".join(lines)

@@ -256,9 +256,10 @@ def main(argv=None) -> int:
 
     def train_mode():
         """Frozen parts stay in eval mode (their norms use the running statistics). Why
-        `--freeze-norms`: the image encoder's BatchNorms see batches of 4 frames; on 2026-12-17 a
-        restart from the shipped model with batch statistics gained on the synthetic rooms in 222
-        steps (.089 -> .062) and lost on every 7-Scenes keyframe (.187 -> .247)."""
+        `--freeze-norms`: the image encoder's BatchNorms see batches of 4 frames, and on
+        2026-12-17 a restart from the shipped model gained on the synthetic rooms in 222 steps
+        (.089 -> .062) while it lost on every 7-Scenes keyframe (.187 -> .247). With frozen norms
+        the loss was about as large (.235), so it is off by default (README)."""
         if hint_only:
             net.eval()
             return

@@ -36,7 +36,7 @@ class _ScaledPoses:
 
 def test_a_rendered_room_agrees_with_itself(room):
     res = check_consistency(room)
-    assert len(res["keyframes"]) >= 5 and res["flagged"] == []
+    assert len(res["keyframes"]) >= 5 and res["flagged"] == [] and res["geometry_abs_rel"] < 0.03
     for r in res["keyframes"]:
         assert abs(np.log(r["best_scale"])) < np.log(1.05), r
         assert all(s["ncc_at_1"] > 0.8 for s in r["sources"]), r
@@ -62,7 +62,7 @@ def test_cli_prints_the_table_and_writes_json(room, tmp_path):
 
 
 def test_7scenes_dev_keyframes_whose_images_disagree_with_their_poses(seven_scenes_path):
-    """Measured 2026-12-17: on 4 of the 15 dev keyframes the sources agree on a depth 1.18-1.34x
+    """Measured 2026-12-17: on 4 of the 15 dev keyframes the sources agree on a depth 1.18-1.38x
     the ground truth; the shipped model predicts 1.11-1.44x too far on those same frames."""
     from edge_app.datasets import open_sequence
     res = check_consistency(open_sequence(seven_scenes_path))
@@ -70,3 +70,4 @@ def test_7scenes_dev_keyframes_whose_images_disagree_with_their_poses(seven_scen
     assert res["flagged"] == [131, 142, 183, 193]
     by_id = {r["frame_id"]: r["best_scale"] for r in res["keyframes"]}
     assert all(by_id[k] > 1.15 for k in res["flagged"])
+    assert res["geometry_abs_rel"] == pytest.approx(np.mean([abs(s - 1) for s in by_id.values()]))
