@@ -85,6 +85,7 @@ def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT
             buf.lost()
             continue
         T = np.asarray(f.world_T_cam, np.float64)
+        buf.tracking()
         is_kf = buf.is_keyframe(T)
         if not is_kf and not buf.needs_padding(n_sources):
             continue

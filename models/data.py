@@ -155,11 +155,11 @@ class TrainSet(torch.utils.data.Dataset):
     scale_range: (lo, hi) or None; with `augment`, each sample's world is scaled by s,
     log-uniform in [lo, hi]: depths, hint depths and camera positions times s, images unchanged.
     That is the same scene built s times larger, seen through the same images, so it is exactly
-    consistent. Why: a network that can read absolute depth from the rooms' look (object sizes,
-    the renderer's camera heights and distances) falls back on that prior where the cost volume
-    is weak; on a scaled world only the poses (the cost volume) carry the scale. The generator's
-    views have a median depth of 2.5 m (room medians 2.1-3.0 m), handheld captures of
-    counters and furniture often less (ICL-NUIM living room: 1.8 m). Off by default."""
+    consistent. Why: a network can read absolute depth from the rooms' look (object sizes, the
+    renderer's camera heights and distances); on a scaled world only the poses (the cost volume)
+    carry the scale. The generator's views have a median depth of 2.5 m (room medians 2.1-3.0 m),
+    handheld captures of counters and furniture often less (ICL-NUIM living room: 1.8 m). Off by
+    default: the restarts with it (2026-12-17) got worse on 7-Scenes (README)."""
 
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
                  hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None,
