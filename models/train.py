@@ -258,7 +258,7 @@ def main(argv=None) -> int:
         """Frozen parts stay in eval mode (their norms use the running statistics). Why
         `--freeze-norms`: the image encoder's BatchNorms see batches of 4 frames, and on
         2026-12-17 a restart from the shipped model gained on the synthetic rooms in 222 steps
-        (.089 -> .062) while it lost on every 7-Scenes keyframe (.187 -> .247). With frozen norms
+        (.089 -> .062) while it lost on 14 of the 15 7-Scenes keyframes (.187 -> .247). With frozen norms
         the loss was about as large (.235), so it is off by default (README)."""
         if hint_only:
             net.eval()

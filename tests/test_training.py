@@ -76,7 +76,8 @@ def test_scale_augment_scales_the_whole_world_and_keeps_it_consistent(synth_root
         m = a["gt"] > 0
         s = float((b["gt"][m] / a["gt"][m]).median())
         assert 0.5 <= s <= 2.0
-        assert torch.allclose(b["gt"], a["gt"] * s, rtol=1e-5) and torch.allclose(b["src_gt"], a["src_gt"] * s, rtol=1e-5)
+        assert torch.allclose(b["gt"], a["gt"] * s, rtol=1e-5)
+        assert torch.allclose(b["src_gt"], a["src_gt"] * s, rtol=1e-5)
         assert torch.allclose(b["hint_depth"], a["hint_depth"] * s, rtol=1e-5)
         assert torch.equal(b["hint_conf"], a["hint_conf"])
         assert torch.allclose(b["world_T_src"][..., :3, 3], a["world_T_src"][..., :3, 3] * s, rtol=1e-5, atol=1e-6)
