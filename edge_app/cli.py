@@ -202,7 +202,22 @@ def cmd_eval_model(args) -> int:
     results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else _progress,
                              frames=args.frames, out_dir=args.keep)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"))
-    _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "results": results})
+    extra = {}
+    if args.consistency:
+        from .consistency import check_consistency
+        from .model_eval import format_split_table, split_by_keyframes
+        cons = check_consistency(seq, n_sources=model.sources, frames=args.frames,
+                                 progress=None if args.quiet else _progress)
+        checked = [r["frame_id"] for r in cons["keyframes"]]
+        split = split_by_keyframes(results, {"agreeing": [i for i in checked if i not in cons["flagged"]],
+                                             "flagged": cons["flagged"]})
+        print(f"\nper part: the keyframes whose images agree with the ground truth and poses, and those "
+              f"`eval consistency` flags ({', '.join(map(str, cons['flagged'])) or 'none'}); keyframes it "
+              "could not check are left out; scale = mean of the per-keyframe median prediction / ground truth")
+        print(format_split_table(split))
+        extra = {"consistency": {"flagged": cons["flagged"], "geometry_abs_rel": cons["geometry_abs_rel"],
+                                 "split": split}}
+    _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "results": results, **extra})
     if args.record:
         from .model_eval import record_in_manifest
         key = record_in_manifest(args.model, args.record, args.precision, results, str(args.dataset))
@@ -440,6 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep", default=None, help="keep each mode's outputs under this folder")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+    p.add_argument("--consistency", action="store_true",
+                   help="also score each mode separately over the keyframes whose images agree with the "
+                        "ground truth and poses and over those `eval consistency` flags")
     p.add_argument("--json", default=None)
     p.add_argument("--record", default=None, metavar="NAME",
                    help="also write the table into the model folder's manifest as metrics.NAME_PRECISION "

@@ -147,6 +147,17 @@ class DepthModel:
                 hint_depth_hw: Optional[np.ndarray] = None, hint_conf_hw: Optional[np.ndarray] = None) -> np.ndarray:
         """Depth (float32 metres) at the output size (K = `output_K(cur)`). Exactly
         `self.sources` sources; hint depth (0 = none) and confidence at the output size."""
+        feeds = self.predict_feeds(cur, cur_feats_chw, src_feats, world_T_cur, world_T_src,
+                                   hint_depth_hw, hint_conf_hw)
+        log_depth = self.predictor.run(None, feeds)[0]
+        return np.exp(log_depth[0, 0]).astype(np.float32)
+
+    def predict_feeds(self, cur: Prepared, cur_feats_chw: np.ndarray, src_feats: Sequence[np.ndarray],
+                      world_T_cur: np.ndarray, world_T_src: Sequence[np.ndarray],
+                      hint_depth_hw: Optional[np.ndarray] = None,
+                      hint_conf_hw: Optional[np.ndarray] = None) -> dict[str, np.ndarray]:
+        """The predict graph's inputs for `predict` (checked), for tools that run the graph
+        themselves (e.g. with an intermediate tensor as an extra output)."""
         if len(src_feats) != self.sources or len(world_T_src) != self.sources:
             raise ValueError(f"the model takes {self.sources} sources, got {len(src_feats)} features "
                              f"and {len(world_T_src)} poses")
@@ -163,5 +174,4 @@ class DepthModel:
                  **sweep_inputs(cur.K_33, world_T_cur, world_T_src, self.image_wh),
                  "hint_depth": np.nan_to_num(hint_depth_hw).astype(np.float32)[None, None],
                  "hint_conf": np.nan_to_num(hint_conf_hw).astype(np.float32)[None, None]}
-        log_depth = self.predictor.run(None, {k: feeds[k] for k in self._names})[0]
-        return np.exp(log_depth[0, 0]).astype(np.float32)
+        return {k: feeds[k] for k in self._names}

@@ -38,23 +38,15 @@ def case_names(confidences: Sequence[float] = DEFAULT_CONFIDENCES) -> list[str]:
     return ["no hint"] + [f"{kind} @ {c:g}" for kind in ("correct", "far", "near") for c in confidences]
 
 
-def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
-                confidences: Sequence[float] = DEFAULT_CONFIDENCES, frames: Optional[int] = None,
-                progress: Optional[Callable] = None) -> dict:
-    """{"cases": {name: mean metrics}, "wrong": {confidence: mean Abs Rel of far and near},
-    "keyframes": n, ...} over the keyframes of `seq` (a
-    dataset with ground-truth depth; the first `frames` frames if given). `progress` wraps the
-    frame loop (e.g. tqdm)."""
-    if wrong_scale <= 0 or not np.isfinite(wrong_scale):
-        raise ValueError(f"wrong_scale must be a positive factor, got {wrong_scale}")
-    if not confidences or any(not 0 < c <= 1 for c in confidences):
-        raise ValueError(f"confidences must be in (0, 1], got {list(confidences)}")
-    names = case_names(confidences)
-    per: dict[str, list] = {n: [] for n in names}
+def keyframes_with_sources(seq, model: DepthModel, frames: Optional[int] = None,
+                           progress: Optional[Callable] = None, desc: str = "hint probe"):
+    """Yield (frame, prepared, feats, world_T_cam, src_feats, src_poses) for every DVMVS keyframe
+    of `seq` with ground-truth depth, with the sources the pipeline would give it (past only,
+    the first keyframes padded with recent frames)."""
     S = model.sources
     buf = KeyframeBuffer()
     n = len(seq) if frames is None else min(frames, len(seq))
-    for i in (progress(range(n), total=n, desc="hint probe") if progress else range(n)):
+    for i in (progress(range(n), total=n, desc=desc) if progress else range(n)):
         f = seq.read(i)
         if not f.has_valid_pose or f.depth_hw is None:
             continue
@@ -68,9 +60,24 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
             buf.pad(T, feats, S)
             continue
         sources = buf.take(i, T, feats, S)
-        if not sources:
-            continue
-        src_poses, src_feats = [p for p, _ in sources], [x for _, x in sources]
+        if sources:
+            yield f, prep, feats, T, [x for _, x in sources], [p for p, _ in sources]
+
+
+def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
+                confidences: Sequence[float] = DEFAULT_CONFIDENCES, frames: Optional[int] = None,
+                progress: Optional[Callable] = None) -> dict:
+    """{"cases": {name: mean metrics}, "wrong": {confidence: mean Abs Rel of far and near},
+    "keyframes": n, ...} over the keyframes of `seq` (a
+    dataset with ground-truth depth; the first `frames` frames if given). `progress` wraps the
+    frame loop (e.g. tqdm)."""
+    if wrong_scale <= 0 or not np.isfinite(wrong_scale):
+        raise ValueError(f"wrong_scale must be a positive factor, got {wrong_scale}")
+    if not confidences or any(not 0 < c <= 1 for c in confidences):
+        raise ValueError(f"confidences must be in (0, 1], got {list(confidences)}")
+    names = case_names(confidences)
+    per: dict[str, list] = {n: [] for n in names}
+    for f, prep, feats, T, src_feats, src_poses in keyframes_with_sources(seq, model, frames, progress):
         gt_out = _at_output(f.depth_hw, model.output_wh)
         has = (gt_out > 0).astype(np.float32)
         hints = [(None, None)] + [(gt_out * s, has * np.float32(c))

@@ -13,14 +13,15 @@ from pathlib import Path
 
 from .depth_model import DepthModel
 from .map_store import MapStore
+from .metrics import mean_metrics
 from .run import run_session
 
 ORDER = ("no-hint", "incremental", "revisit", "offline")
 
 
 def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, out_dir=None) -> list[dict]:
-    """[{"mode", "mean" (metrics), "per_keyframe_ms" (median), "stages_ms", "hint_coverage",
-    "keyframes"}] in the order of `modes`."""
+    """[{"mode", "mean" (metrics), "per_keyframe" (metrics with frame_id), "per_keyframe_ms"
+    (median), "stages_ms", "hint_coverage", "keyframes"}] in the order of `modes`."""
     from sim.camera import SimulatedCamera
 
     modes = list(modes)
@@ -33,10 +34,36 @@ def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, ou
         for mode in modes:
             s = run_session(SimulatedCamera(seq, stop=frames), model, mode, "eval", root / mode, store,
                             ground_truth=seq, progress=progress, log=lambda *a: None, relocalise=False)
-            res.append({"mode": mode, "mean": s["metrics"], "keyframes": s["predicted"],
+            res.append({"mode": mode, "mean": s["metrics"], "per_keyframe": s["per_frame_metrics"],
+                        "keyframes": s["predicted"],
                         "per_keyframe_ms": s["per_keyframe_ms"]["median"], "stages_ms": s["stages_ms"],
                         "hint_coverage": s.get("hint_coverage_mean", 0.0)})
     return res
+
+
+def split_by_keyframes(results: list[dict], parts: dict) -> list[dict]:
+    """Each mode's mean metrics over the keyframes of each part, e.g. {"agreeing": ids, "flagged":
+    ids} from `edge-app eval consistency`: [{"mode", name: metrics, ...}]; keyframes in no part
+    are left out, and a part without keyframes has {"frames": 0}."""
+    sets = {name: {str(i) for i in ids} for name, ids in parts.items()}
+    return [{"mode": r["mode"], **{name: mean_metrics([m for m in r["per_keyframe"] if str(m["frame_id"]) in ids])
+                                   for name, ids in sets.items()}} for r in results]
+
+
+def format_split_table(split: list[dict]) -> str:
+    """Abs Rel and mean median scale per mode over the parts of `split_by_keyframes`, with the
+    number of keyframes in each."""
+    names = [k for k in split[0] if k != "mode"]
+    head = f"{'mode':12s} " + " ".join(f"{n + ' ' + k:>18s}" for n in names for k in ("Abs Rel", "scale", "kf"))
+    lines = [head, "-" * len(head)]
+    for r in split:
+        cells = []
+        for n in names:
+            m = r[n]
+            cells += ([f"{m['abs_rel']:18.4f}", f"{m['scale_pred_over_gt']:18.3f}"] if m["frames"]
+                      else [f"{'-':>18s}"] * 2) + [f"{m['frames']:18d}"]
+        lines.append(f"{r['mode']:12s} " + " ".join(cells))
+    return "\n".join(lines)
 
 
 def record_in_manifest(model_dir, name: str, precision: str, results: list[dict], dataset: str) -> str:

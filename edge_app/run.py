@@ -101,7 +101,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     relocalised from them as well as from geometry, whichever accepts first.
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
-    Returns the summary written to timings.json (plus "metrics" when scored)."""
+    Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     out = Path(out_dir)
@@ -266,7 +266,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
         metrics = depth_result_to_json(res)
         _write_json(out / "metrics.json", metrics)
         summary["metrics"] = res["mean"]
-    _write_json(out / "timings.json", {k: v for k, v in summary.items() if k != "metrics"})
+        summary["per_frame_metrics"] = metrics["per_frame"]
+    _write_json(out / "timings.json", {k: v for k, v in summary.items() if k not in ("metrics", "per_frame_metrics")})
     return summary
 
 

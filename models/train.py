@@ -20,7 +20,9 @@ network while the network learns to read hints.
 are N steps old (a new `OUT/hints_stepS` folder; the old one can then be deleted).
 
 Logs: a progress line every `--log-every` steps (loss parts, samples/s, ETA) and validation
-metrics on held-out seeds every `--val-every` steps, appended to `OUT/val.jsonl`.
+metrics on held-out seeds every `--val-every` steps, appended to `OUT/val.jsonl` together with
+what the Hint MLP reads from a hint (`models.hint_response.summary`: score weight and pull at
+confidence 0.05 and 0.5).
 """
 from __future__ import annotations
 
@@ -39,6 +41,7 @@ import torch
 from edge_app.metrics import depth_metrics
 
 from .data import HINT_FULL, HINT_NONE, HINT_PARTIAL, TrainSet, load_sequence
+from .hint_response import layers_from_state_dict, summary as hint_mlp_summary
 from .losses import total_loss
 from .network import CONFIGS, DoubleTake
 
@@ -329,7 +332,9 @@ def main(argv=None) -> int:
         if a.real_val is not None:
             res.update(real_validation(net, a.real_val, train_seqs[:2], a.real_val_frames, real_val_modes))
         rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
-               "hint_stage": state["hints"] is not None, "train_only": a.train_only, **res}
+               "hint_stage": state["hints"] is not None, "train_only": a.train_only, **res,
+               "hint_mlp": hint_mlp_summary(layers_from_state_dict(
+                   {k: v for k, v in net.state_dict().items() if k.startswith("hint_mlp.")}))}
         with open(a.out / "val.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         log("validation " + " | ".join(f"{k}: " + " ".join(f"{m} {v:.4f}" for m, v in r.items())

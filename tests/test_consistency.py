@@ -71,3 +71,20 @@ def test_7scenes_dev_keyframes_whose_images_disagree_with_their_poses(seven_scen
     by_id = {r["frame_id"]: r["best_scale"] for r in res["keyframes"]}
     assert all(by_id[k] > 1.15 for k in res["flagged"])
     assert res["geometry_abs_rel"] == pytest.approx(np.mean([abs(s - 1) for s in by_id.values()]))
+
+
+def test_eval_model_scores_the_agreeing_and_the_flagged_keyframes_apart(room, tmp_path):
+    """`eval model --consistency`: on a room that agrees with itself every checked keyframe is in
+    the agreeing part, none is flagged, and the agreeing part's metrics are the mode's own."""
+    out = tmp_path / "m.json"
+    r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "model", "--dataset", str(room.path),
+                        "--modes", "no-hint", "--frames", "16", "--consistency", "--json", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "agreeing Abs Rel" in r.stdout and "flagged kf" in r.stdout
+    res = json.loads(out.read_text())
+    part = res["consistency"]["split"][0]
+    assert res["consistency"]["flagged"] == [] and part["flagged"]["frames"] == 0
+    mode = res["results"][0]
+    assert part["agreeing"]["frames"] == mode["mean"]["frames"] >= 3
+    assert part["agreeing"]["abs_rel"] == pytest.approx(mode["mean"]["abs_rel"])

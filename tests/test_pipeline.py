@@ -154,6 +154,19 @@ def test_eval_model_scores_every_mode(room, tmp_path):
         assert r["mean"]["frames"] == r["keyframes"] >= 3 and r["per_keyframe_ms"] > 0
     assert json.loads((tmp_path / "revisit" / "metrics.json").read_text())["frames"] == res[2]["keyframes"]
     assert "offline" in format_modes_table(res)
+    # per keyframe: the scored frames, which split into parts whose frame-weighted means are the mode's
+    from edge_app.model_eval import format_split_table, split_by_keyframes
+    ids = [m["frame_id"] for m in res[0]["per_keyframe"]]
+    assert len(ids) == res[0]["keyframes"]
+    split = split_by_keyframes(res, {"first": ids[:2], "rest": ids[2:], "none": []})
+    for r, parts in zip(res, split):
+        first = [m for m in r["per_keyframe"] if m["frame_id"] in ids[:2]]
+        assert parts["first"]["frames"] == len(first) and parts["none"] == {"frames": 0}
+        n1, n2 = parts["first"]["frames"], parts["rest"]["frames"]
+        assert n1 + n2 == r["mean"]["frames"] - len([m for m in r["per_keyframe"] if m["frame_id"] not in ids])
+    assert split[0]["first"]["frames"] * split[0]["first"]["abs_rel"] + split[0]["rest"]["frames"] * \
+        split[0]["rest"]["abs_rel"] == pytest.approx(res[0]["mean"]["frames"] * res[0]["mean"]["abs_rel"])
+    assert "first Abs Rel" in format_split_table(split)
     with pytest.raises(ValueError, match="incremental before"):
         evaluate_modes(room, model, ["revisit"])
 

@@ -152,6 +152,8 @@ def test_training_run_hint_stage_validation_and_resume(synth_root, tmp_path):
     val = [json.loads(x) for x in (out / "val.jsonl").read_text().splitlines()]
     assert val[-1]["step"] == 2 and {"no_hint", "hint"} <= set(val[-1])
     assert 0 < val[-1]["no_hint"]["abs_rel"] < 10
+    from models.hint_response import layers_from_state_dict, summary
+    assert val[-1]["hint_mlp"] == summary(layers_from_state_dict(ck["net"]))      # this network's Hint MLP
     w_before = ck["net"]["heads.3.weight"].clone()
     assert main(args + ["--steps", "3"]) == 0                 # resumes, does not start over
     ck2 = torch.load(out / "last.pt", weights_only=False)
