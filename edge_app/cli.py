@@ -241,10 +241,21 @@ def cmd_eval_hints(args) -> int:
 def cmd_eval_consistency(args) -> int:
     from .consistency import check_consistency, format_consistency_table
     from .datasets import open_sequence
-    res = check_consistency(open_sequence(args.dataset), n_sources=args.sources, frames=args.frames,
+    seq = open_sequence(args.dataset)
+    res = check_consistency(seq, n_sources=args.sources, frames=args.frames,
                             progress=None if args.quiet else _progress)
     print(format_consistency_table(res))
-    _write_json(args.json, {"dataset": str(args.dataset), **res})
+    out = {"dataset": str(args.dataset), **res}
+    if args.pairs:
+        import cv2
+        from .consistency import format_pairs_table, pairs_image, pairwise_scales
+        pairs = pairwise_scales(seq, frames=args.frames, progress=None if args.quiet else _progress)
+        print("\n" + format_pairs_table(pairs))
+        if not cv2.imwrite(str(args.pairs), pairs_image(pairs)):
+            raise OSError(f"could not write {args.pairs} (a .png path in a writable folder?)")
+        print(f"wrote {args.pairs}")
+        out["pairs"] = pairs
+    _write_json(args.json, out)
     return 0
 
 
@@ -480,6 +491,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True)
     p.add_argument("--sources", type=int, default=4, help="sources per keyframe (the edge model's 4)")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--pairs", default=None, metavar="PNG",
+                   help="also compare every pair of keyframes (up to 1.5 m apart): a table and a picture of "
+                        "the best depth scale per pair, which shows groups of frames whose poses disagree")
     p.add_argument("--json", default=None)
 
     p = add(ev, "revisit", cmd_eval_revisit, "first visit on frames before --split builds a map; the rest is "

@@ -29,6 +29,18 @@ FLAG_RATIO = 1.1
 WORK_WIDTH = 320          # larger images are compared at this width (speed; 1 px blur)
 
 
+def _work_wh(rgb_hw3: np.ndarray) -> tuple[int, int]:
+    H, W = rgb_hw3.shape[:2]
+    return (W, H) if W <= WORK_WIDTH else (WORK_WIDTH, round(H * WORK_WIDTH / W))
+
+
+def _K_and_depth(f, wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """K and ground-truth depth (metres, 0 = none; nearest) of a frame at the work size."""
+    H, W = f.rgb_hw3.shape[:2]
+    return (scale_K(f.K_33, (W, H), wh),
+            cv2.resize(np.nan_to_num(f.depth_hw).astype(np.float32), wh, interpolation=cv2.INTER_NEAREST))
+
+
 def _grey(rgb_hw3: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
     g = cv2.cvtColor(cv2.resize(rgb_hw3, wh, interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2GRAY)
     return cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.0)
@@ -89,8 +101,7 @@ def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT
         is_kf = buf.is_keyframe(T)
         if not is_kf and not buf.needs_padding(n_sources):
             continue
-        H, W = f.rgb_hw3.shape[:2]
-        wh = (W, H) if W <= WORK_WIDTH else (WORK_WIDTH, round(H * WORK_WIDTH / W))
+        wh = _work_wh(f.rgb_hw3)
         item = (f.frame_id, _grey(f.rgb_hw3, wh))
         if not is_kf:
             buf.pad(T, item, n_sources)
@@ -98,8 +109,7 @@ def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT
         sources = buf.take(f.frame_id, T, item, n_sources)
         if not sources or f.depth_hw is None:
             continue
-        K = scale_K(f.K_33, (W, H), wh)
-        depth = cv2.resize(np.nan_to_num(f.depth_hw).astype(np.float32), wh, interpolation=cv2.INTER_NEAREST)
+        K, depth = _K_and_depth(f, wh)
         per_src, seen = [], set()
         for src_T, (src_id, src_grey) in sources:
             if src_id in seen:          # padding repeats sources
@@ -125,6 +135,85 @@ def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT
     return {"keyframes": rows, "flagged": [r["frame_id"] for r in rows if r["flagged"]],
             "geometry_abs_rel": geometry_abs_rel,
             "scale_range": [float(scales.min()), float(scales.max())], "flag_ratio": FLAG_RATIO}
+
+
+def pairwise_scales(seq, scales: Sequence[float] = DEFAULT_SCALES, frames: Optional[int] = None,
+                    max_baseline_m: float = 1.5, progress: Optional[Callable] = None) -> dict:
+    """{"frame_ids": [...], "best_scale": rows x cols (row = the keyframe warped with its ground
+    truth, column = the keyframe it is compared with; None on the diagonal, beyond
+    `max_baseline_m` or with too little overlap), "ncc_best": the same for the NCC} over every
+    DVMVS keyframe with ground truth. Where one keyframe's best scale is far from 1 for some
+    columns and near 1 for others, its pose disagrees with those frames' poses (the relative
+    pose is wrong), not with its own depth."""
+    scales = np.asarray(scales, np.float64)
+    buf = KeyframeBuffer()
+    kfs = []
+    n = len(seq) if frames is None else min(frames, len(seq))
+    for i in (progress(range(n), total=n, desc="keyframes") if progress else range(n)):
+        f = seq.read(i)
+        if not f.has_valid_pose:
+            buf.lost()
+            continue
+        T = np.asarray(f.world_T_cam, np.float64)
+        if not buf.offer(f.frame_id, T) or f.depth_hw is None:
+            continue
+        wh = _work_wh(f.rgb_hw3)
+        K, depth = _K_and_depth(f, wh)
+        kfs.append((f.frame_id, T, _grey(f.rgb_hw3, wh), depth, K))
+    if len(kfs) < 2:
+        raise ValueError("fewer than two keyframes with ground truth: nothing to compare")
+    best = [[None] * len(kfs) for _ in kfs]
+    ncc = [[None] * len(kfs) for _ in kfs]
+    for a, (_, T_a, grey_a, depth_a, K_a) in enumerate(kfs):
+        for b, (_, T_b, grey_b, _, _) in enumerate(kfs):
+            b_T_a = np.linalg.inv(T_b) @ T_a
+            if a == b or np.linalg.norm(b_T_a[:3, 3]) > max_baseline_m:
+                continue
+            sc = match_scores(grey_a, grey_b, depth_a, K_a, b_T_a, scales)
+            if not np.isnan(sc).all():
+                k = int(np.nanargmax(sc))
+                best[a][b], ncc[a][b] = float(scales[k]), float(sc[k])
+    return {"frame_ids": [k[0] for k in kfs], "best_scale": best, "ncc_best": ncc,
+            "scale_range": [float(scales.min()), float(scales.max())], "max_baseline_m": max_baseline_m}
+
+
+def format_pairs_table(res: dict) -> str:
+    """The best-scale matrix as text, rows = keyframe warped, columns = keyframe compared with."""
+    ids = [str(i) for i in res["frame_ids"]]
+    w = max(5, max(len(i) for i in ids))
+    lines = [f"best depth scale per keyframe pair (row warped with its ground truth into column; "
+             f"- = same frame, over {res['max_baseline_m']:g} m apart or too little overlap)",
+             " " * w + " " + " ".join(i.rjust(w) for i in ids)]
+    for i, row in zip(ids, res["best_scale"]):
+        lines.append(i.rjust(w) + " " + " ".join(("-" if v is None else f"{v:.2f}").rjust(w) for v in row))
+    return "\n".join(lines)
+
+
+def pairs_image(res: dict, cell_px: int = 36) -> np.ndarray:
+    """The best-scale matrix as a BGR picture: green where a pair agrees (scale 1), red where the
+    row's depth must be scaled up to match, blue down, grey where not compared; frame ids on the
+    axes and each cell's value."""
+    ids = [str(i) for i in res["frame_ids"]]
+    n, margin = len(ids), 48
+    lo, hi = np.log(res["scale_range"][0]), np.log(res["scale_range"][1])
+    img = np.full((margin + n * cell_px, margin + n * cell_px, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for a in range(n):
+        for b in range(n):
+            v = res["best_scale"][a][b]
+            y0, x0 = margin + a * cell_px, margin + b * cell_px
+            if v is None:
+                colour = (200, 200, 200)
+            else:
+                t = float(np.clip(np.log(v) / (hi if v >= 1 else lo), 0, 1))        # 0 at 1, 1 at the range's ends
+                colour = (0, 200, 0) if t == 0 else ((0, int(200 * (1 - t)), int(255 * t)) if v > 1
+                                                     else (int(255 * t), int(200 * (1 - t)), 0))
+            cv2.rectangle(img, (x0, y0), (x0 + cell_px - 2, y0 + cell_px - 2), colour, -1)
+            if v is not None:
+                cv2.putText(img, f"{v:.2f}", (x0 + 2, y0 + cell_px // 2 + 4), font, 0.33, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(img, ids[a], (2, margin + a * cell_px + cell_px // 2 + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, ids[a], (margin + a * cell_px + 2, margin - 8), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
 
 
 def format_consistency_table(res: dict) -> str:

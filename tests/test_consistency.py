@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import render_room
-from edge_app.consistency import check_consistency
+from edge_app.consistency import check_consistency, pairs_image, pairwise_scales
 
 
 @pytest.fixture(scope="module")
@@ -52,13 +52,62 @@ def test_poses_at_the_wrong_scale_are_found_and_flagged(room):
 
 
 def test_cli_prints_the_table_and_writes_json(room, tmp_path):
-    out = tmp_path / "c.json"
+    import cv2
+    out, png = tmp_path / "c.json", tmp_path / "pairs.png"
     r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "consistency", "--dataset", str(room.path),
-                        "--frames", "16", "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+                        "--frames", "16", "--json", str(out), "--pairs", str(png), "--quiet"],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert "keyframes flagged" in r.stdout
+    assert "keyframes flagged" in r.stdout and "best depth scale per keyframe pair" in r.stdout
     res = json.loads(out.read_text())
     assert res["keyframes"] and {"best_scale", "flagged", "sources"} <= set(res["keyframes"][0])
+    n = len(res["pairs"]["frame_ids"])
+    assert n >= 3 and cv2.imread(str(png)).shape[:2] == pairs_image(res["pairs"]).shape[:2]
+
+
+class _SegmentScaled(_ScaledPoses):
+    """Camera positions from frame id `start` on scaled by `s` about the position of that frame:
+    relative poses within that segment are s times too long, those before it are right."""
+
+    def __init__(self, seq, s: float, start):
+        super().__init__(seq, s)
+        self.start = start
+        first = next(f for f in map(seq.read, range(len(seq))) if f.frame_id == start)
+        self.origin = np.array(first.world_T_cam, np.float64)[:3, 3]
+
+    def read(self, i):
+        f = self.seq.read(i)
+        if f.frame_id < self.start:
+            return f
+        T = np.array(f.world_T_cam, np.float64)
+        T[:3, 3] = self.origin + self.s * (T[:3, 3] - self.origin)
+        return dataclasses.replace(f, world_T_cam=T)
+
+
+def test_pairwise_scales_find_the_segment_whose_relative_poses_are_wrong(room):
+    """Pairs within the correct part agree (scale 1); pairs within the part whose relative
+    poses are 1.3x too long agree on 1.3; the picture shows agreement in green."""
+    res = pairwise_scales(room)
+    ids = res["frame_ids"]
+    vals = [v for row in res["best_scale"] for v in row if v is not None]
+    assert len(ids) >= 6 and len(vals) >= len(ids) and all(abs(np.log(v)) < np.log(1.05) for v in vals)
+    assert all(res["best_scale"][i][i] is None for i in range(len(ids)))
+    img = pairs_image(res, cell_px=20)
+    a, b = next((a, b) for a in range(len(ids)) for b in range(len(ids)) if res["best_scale"][a][b] is not None)
+    centre = lambda a, b: img[48 + a * 20 + 3, 48 + b * 20 + 3]   # noqa: E731  (a corner away from the text)
+    assert centre(a, b)[1] > 150 and centre(a, b)[2] < 100          # green
+    assert tuple(centre(0, 0)) == (200, 200, 200)                     # the diagonal: not compared
+    start = ids[len(ids) // 2]
+    seg = pairwise_scales(_SegmentScaled(room, 1.3, start))
+    late = [i for i, f in enumerate(seg["frame_ids"]) if f >= start]
+    early = [i for i, f in enumerate(seg["frame_ids"]) if f < start]
+    within = lambda part: [seg["best_scale"][a][b] for a in part for b in part  # noqa: E731
+                           if seg["best_scale"][a][b] is not None]
+    assert len(within(early)) >= 2 and len(within(late)) >= 2
+    assert all(abs(np.log(v)) < np.log(1.05) for v in within(early)), within(early)
+    assert np.median(within(late)) == pytest.approx(1.3, rel=0.05), within(late)
+    with pytest.raises(ValueError, match="two keyframes"):
+        pairwise_scales(room, frames=1)
 
 
 def test_7scenes_dev_keyframes_whose_images_disagree_with_their_poses(seven_scenes_path):
