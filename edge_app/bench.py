@@ -12,6 +12,7 @@ import numpy as np
 from .datasets.base import SequenceReader
 from .frame import scale_K
 from .fuse import FUSE_SIZE_WH, depth_for_fusion
+from .machine import format_machine, machine_info
 from .tsdf_map import TsdfMap
 
 
@@ -87,7 +88,7 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
         m.vbg.save(str(npz))
         npz_bytes = npz.stat().st_size
     return {
-        "dataset": str(seq.path), "frames": len(frames), "size_wh": list(size_wh),
+        "machine": machine_info(), "dataset": str(seq.path), "frames": len(frames), "size_wh": list(size_wh),
         "voxel_size_m": m.config.voxel_size_m, "blocks": m.num_blocks, "mesh_triangles": len(mesh.triangles),
         "integrate": _stats_ms(t_int), "render_with_confidence": _stats_ms(t_ren),
         "render_with_confidence_at_hint_size": {**_stats_ms(t_small), "size_wh": list(hint_wh)},
@@ -118,6 +119,7 @@ def format_bench_map(r: dict) -> str:
                f"{r['render_vs_ray_cast_alone']:.3f}")
     out.append(f"map file {r['map_file_bytes'] / 1e6:.2f} MB vs Open3D npz {r['open3d_npz_bytes'] / 1e6:.2f} MB "
                f"(ratio {r['size_ratio_vs_open3d_npz']:.3f})")
+    out.append(format_machine(r["machine"]))
     return "\n".join(out)
 
 
@@ -145,7 +147,8 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     variants = [("edge-int8", model_dir, "int8"), ("edge-fp32", model_dir, "fp32")]
     if paper_dir is not None:
         variants.append(("paper-fp32", paper_dir, "fp32"))
-    out = {"dataset": str(seq.path), "frames": len(frames), "repeats": repeats, "threads": threads,
+    out = {"machine": machine_info(), "dataset": str(seq.path), "frames": len(frames), "repeats": repeats,
+           "threads": threads,
            "decode_per_frame": _stats_ms(t_dec), "variants": {}}
     for name, d, prec in variants:
         model = DepthModel(d, prec, threads=threads)
@@ -183,4 +186,5 @@ def format_bench_pipeline(r: dict) -> str:
     lines.append(f"int8 / fp32 per keyframe: {r['int8_over_fp32']:.2f}" +
                  (f"; edge int8 / paper-size fp32: {r['edge_int8_over_paper_fp32']:.3f}"
                   if "edge_int8_over_paper_fp32" in r else ""))
+    lines.append(format_machine(r["machine"]))
     return "\n".join(lines)

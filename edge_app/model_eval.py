@@ -12,6 +12,7 @@ import tempfile
 from pathlib import Path
 
 from .depth_model import DepthModel
+from .machine import machine_info
 from .map_store import MapStore
 from .metrics import mean_metrics
 from .run import run_session
@@ -80,7 +81,7 @@ def record_in_manifest(model_dir, name: str, precision: str, results: list[dict]
     metrics = manifest.setdefault("metrics", {})
     metrics["measured"] = (f"{datetime.date.today().isoformat()}, `edge-app eval model --record` (DVMVS keyframes, "
                            "past-only sources except offline pass 2, metrics at the ground truth's resolution)")
-    metrics[key] = {"dataset": dataset, **{
+    metrics[key] = {"dataset": dataset, "machine": machine_info(), **{
         r["mode"]: {**{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r["mean"].items()},
                     "ms_per_keyframe": round(r["per_keyframe_ms"], 1), "hint_coverage": round(r["hint_coverage"], 3)}
         for r in results}}
@@ -88,7 +89,7 @@ def record_in_manifest(model_dir, name: str, precision: str, results: list[dict]
     if a and b:     # both precisions recorded: the int8 change of Abs Rel per mode (%)
         metrics[f"{name}_int8_vs_fp32_abs_rel_change_pct"] = {
             m: round(100 * (a[m]["abs_rel"] / b[m]["abs_rel"] - 1), 2)
-            for m in a if m in b and isinstance(a[m], dict) and isinstance(b[m], dict)}
+            for m in a if m in ORDER and m in b}
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=1) + "\n")
     tmp.replace(path)

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from edge_app.machine import format_machine, machine_info
+
 from .export import PREDICT_INPUTS, example_inputs, export
 from .network import CONFIGS, DoubleTake
 
@@ -103,8 +105,11 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     rows = bench(a.runs, a.threads)
     print(format_table(rows, a.threads))
+    machine = machine_info()
+    print(format_machine(machine))
     if a.json:
-        Path(a.json).write_text(json.dumps({"threads": a.threads, "runs": a.runs, "rows": rows}, indent=1))
+        Path(a.json).write_text(json.dumps({"machine": machine, "threads": a.threads, "runs": a.runs, "rows": rows},
+                                           indent=1))
     return 0
 
 

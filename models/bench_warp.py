@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from edge_app.machine import format_machine, machine_info
+
 CONFIGS = [  # name, sources, planes, channels, H, W
     ("paper 7x64 @128x96", 7, 64, 16, 96, 128),
     ("7x32 @128x96", 7, 32, 16, 96, 128),
@@ -132,8 +134,11 @@ def main(argv=None) -> int:
         rows.append({"config": name, "sources": S, "planes": D, "channels": C, "h": H, "w": W,
                      "gridsample_ms": round(g, 2), "cv2_ms": round(c, 2)})
         print(f"{name:<22}{g:>18.1f}{c:>17.1f}{c / g:>7.2f}", flush=True)
+    machine = machine_info()
+    print(format_machine(machine))
     if args.json:
-        Path(args.json).write_text(json.dumps({"threads": 2, "repeats": args.repeats, "rows": rows}, indent=1))
+        Path(args.json).write_text(json.dumps({"machine": machine, "threads": 2, "repeats": args.repeats, "rows": rows},
+                                              indent=1))
         print(f"wrote {args.json}")
     return 0
 

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from edge_app.depth_model import MANIFEST, MANIFEST_FORMAT, MANIFEST_VERSION, sha256_file, sweep_inputs
+from edge_app.machine import machine_info
 
 from .data import RGB_MEAN, RGB_STD, TrainSet, load_sequence
 from .export import export
@@ -224,6 +225,7 @@ def main(argv=None) -> int:
         lat[prec] = {"encoder_ms": time_session(a.out / f[prec]["encoder"]["path"], enc_feed),
                      "predict_ms": time_session(a.out / f[prec]["predict"]["path"], pf)}
     lat["int8_over_fp32_predict"] = lat["int8"]["predict_ms"] / lat["fp32"]["predict_ms"]
+    lat["machine"] = machine_info()
     manifest["latency_ms_2_threads"] = lat
     (a.out / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
     print(json.dumps(lat, indent=1))

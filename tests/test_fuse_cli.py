@@ -91,6 +91,7 @@ def test_bench_map_prints_and_writes_json(room_seq, tmp_path, capsys):
         assert r[k]["median_ms"] > 0 and r[k]["p95_ms"] >= r[k]["median_ms"]
     assert 0 < r["size_ratio_vs_open3d_npz"] < 0.125
     assert r["render_vs_ray_cast_alone"] > 0 and "ray cast alone" in text
+    assert r["machine"]["cores"] >= 1 and "machine: " in text            # timings say where they were taken
 
 
 def test_allocator_tuning_applies_on_glibc():

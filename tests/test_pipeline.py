@@ -171,6 +171,25 @@ def test_eval_model_scores_every_mode(room, tmp_path):
         evaluate_modes(room, model, ["revisit"])
 
 
+def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
+    """`bench pipeline`: per-stage medians for edge int8 and fp32 from the same run, their ratio,
+    and the machine it ran on, printed and in the JSON."""
+    out = tmp_path / "b.json"
+    r = subprocess.run([sys.executable, "-m", "edge_app.cli", "bench", "pipeline", "--dataset", str(room.path),
+                        "--repeats", "1", "-q", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "per keyframe" in r.stdout and "int8 / fp32" in r.stdout and "machine: " in r.stdout
+    res = json.loads(out.read_text())
+    v = res["variants"]
+    assert set(v) == {"edge-int8", "edge-fp32"} and res["machine"]["cores"] >= 1
+    for name in v:
+        assert v[name]["keyframes"] >= 3
+        assert all(v[name]["stages_ms"][s] > 0 for s in ("encoder", "hint_render", "predict", "fusion", "landmarks"))
+        assert v[name]["per_keyframe_p95_ms"] >= v[name]["per_keyframe_ms"] > v[name]["stages_ms"]["predict"]
+    assert res["int8_over_fp32"] == pytest.approx(v["edge-int8"]["per_keyframe_ms"] / v["edge-fp32"]["per_keyframe_ms"],
+                                                  abs=1e-3)
+
+
 def test_run_feeds_the_serial_link_with_each_keyframe(room, model, tmp_path):
     """run_session -> ObstacleSender over a real pty -> FakeRobot: the last decoded message holds
     the obstacle distances of the last predicted keyframe's depth."""
@@ -212,3 +231,23 @@ def test_eval_revisit_compares_moved_poses_with_aligned_ones(room, tmp_path):
     assert res["summary"]["trials"] == 1 and "aligned poses" in format_revisits(res)
     with pytest.raises(ValueError, match="split"):
         evaluate_revisits(room, model, split=0, trials=1)
+
+
+def test_record_in_manifest_keeps_the_files_valid_and_compares_the_precisions(tmp_path):
+    """`eval model --record`: the table goes into the manifest with the machine it was measured
+    on; with both precisions recorded, the int8 change of Abs Rel per mode; the model still loads."""
+    import shutil
+    from edge_app.depth_model import DEFAULT_MODEL_DIR
+    from edge_app.model_eval import record_in_manifest
+    d = tmp_path / "edge"
+    shutil.copytree(DEFAULT_MODEL_DIR, d)
+    row = lambda mode, a: {"mode": mode, "mean": {"abs_rel": a, "frames": 3}, "per_keyframe_ms": 80.0,  # noqa: E731
+                           "hint_coverage": 0.5}
+    record_in_manifest(d, "room", "fp32", [row("no-hint", 0.10), row("revisit", 0.08)], "a room")
+    record_in_manifest(d, "room", "int8", [row("no-hint", 0.11), row("revisit", 0.08)], "a room")
+    m = json.loads((d / "manifest.json").read_text())["metrics"]
+    assert m["room_int8"]["no-hint"]["abs_rel"] == 0.11 and m["room_int8"]["machine"]["cores"] >= 1
+    assert m["room_int8_vs_fp32_abs_rel_change_pct"] == {"no-hint": 10.0, "revisit": 0.0}
+    DepthModel(d, "int8")                                   # the sha256 entries still match
+    with pytest.raises(ValueError, match="metrics name"):
+        record_in_manifest(d, "../x", "int8", [], "a room")
