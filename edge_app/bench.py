@@ -132,9 +132,11 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
                    progress: bool = True, landmarks: bool = True) -> dict:
     """Incremental mode over the whole sequence `repeats` times per model variant (edge int8,
     edge fp32, and a paper-size model folder when given), frames decoded once beforehand;
-    with the landmark stage as `run` has it (`landmarks=False`: without).
+    with the landmark stage as `run` has it, beside the hint render and prediction, and edge
+    int8 once more with the landmarks after them (`landmarks=False`: without landmarks).
     Reports per variant the median over repeats of each stage's median and of the per-keyframe
-    total, and the ratios int8/fp32 and edge/paper measured in the same run."""
+    wall time, and the ratios int8/fp32, landmarks beside/after and edge/paper measured in the
+    same run; the runs of the variants alternate, so a machine's slow minute is shared."""
     from tqdm import tqdm
     from .depth_model import DepthModel
     from .pipeline import DepthPipeline
@@ -144,29 +146,38 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
         t0 = time.perf_counter()
         frames.append(seq.read(i))
         t_dec.append(time.perf_counter() - t0)
-    variants = [("edge-int8", model_dir, "int8"), ("edge-fp32", model_dir, "fp32")]
+    variants = [("edge-int8", model_dir, "int8", True), ("edge-fp32", model_dir, "fp32", True)]
+    if landmarks:
+        variants.append(("edge-int8-lm-after", model_dir, "int8", False))
     if paper_dir is not None:
-        variants.append(("paper-fp32", paper_dir, "fp32"))
+        variants.append(("paper-fp32", paper_dir, "fp32", True))
     out = {"machine": machine_info(), "dataset": str(seq.path), "frames": len(frames), "repeats": repeats,
            "threads": threads,
            "decode_per_frame": _stats_ms(t_dec), "variants": {}}
-    for name, d, prec in variants:
-        model = DepthModel(d, prec, threads=threads)
-        runs = []
-        for r in range(repeats if name != "paper-fp32" else 1):
-            pipe = DepthPipeline(model, "incremental", landmarks=LandmarkBuilder() if landmarks else None)
+    models = {name: DepthModel(d, prec, threads=threads) for name, d, prec, _ in variants}
+    runs: dict = {name: [] for name, *_ in variants}
+    for r in range(repeats):
+        for name, _, _, alongside in variants:
+            if name == "paper-fp32" and r:
+                continue                                    # one run: it is 15x slower
+            pipe = DepthPipeline(models[name], "incremental", landmarks=LandmarkBuilder() if landmarks else None,
+                                 landmarks_alongside=alongside)
             for f in tqdm(frames, desc=f"{name} run {r + 1}", unit="frame", disable=not progress):
                 pipe.process(f)
-            runs.append(pipe.stats.summary())
-        stages = sorted({k for s in runs for k in s["stages_ms"]})
+            runs[name].append(pipe.stats.summary())
+    for name, rs in runs.items():
+        stages = sorted({k for s in rs for k in s["stages_ms"]})
         out["variants"][name] = {
-            "model_id": model.model_id, "keyframes": runs[0]["predicted"], "runs": len(runs),
-            "per_keyframe_ms": float(np.median([s["per_keyframe_ms"]["median"] for s in runs])),
-            "per_keyframe_p95_ms": float(np.median([s["per_keyframe_ms"]["p95"] for s in runs])),
-            "stages_ms": {k: float(np.median([s["stages_ms"][k]["median"] for s in runs if k in s["stages_ms"]]))
+            "model_id": models[name].model_id, "keyframes": rs[0]["predicted"], "runs": len(rs),
+            "per_keyframe_ms": float(np.median([s["per_keyframe_ms"]["median"] for s in rs])),
+            "per_keyframe_p95_ms": float(np.median([s["per_keyframe_ms"]["p95"] for s in rs])),
+            "stages_ms": {k: float(np.median([s["stages_ms"][k]["median"] for s in rs if k in s["stages_ms"]]))
                           for k in stages}}
     v = out["variants"]
     out["int8_over_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-fp32"]["per_keyframe_ms"], 3)
+    if "edge-int8-lm-after" in v:
+        out["landmarks_beside_over_after"] = round(v["edge-int8"]["per_keyframe_ms"]
+                                                   / v["edge-int8-lm-after"]["per_keyframe_ms"], 3)
     if "paper-fp32" in v:
         out["edge_int8_over_paper_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["paper-fp32"]["per_keyframe_ms"], 4)
     return out
@@ -174,15 +185,18 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
 
 def format_bench_pipeline(r: dict) -> str:
     names = list(r["variants"])
+    w = max(13, max(len(n) for n in names) + 2)
     stages = ["keyframe", "encoder", "hint_render", "predict", "fusion", "landmarks"]
-    head = f"{'stage (median ms)':20s}" + "".join(f"{n:>13s}" for n in names)
+    head = f"{'stage (median ms)':20s}" + "".join(f"{n:>{w}s}" for n in names)
     lines = [f"pipeline benchmark: incremental mode on {r['dataset']} ({r['frames']} frames, "
              f"{r['threads']} threads, median over {r['repeats']} runs)", head, "-" * len(head)]
-    for s in stages:
-        lines.append(f"{s:20s}" + "".join(f"{r['variants'][n]['stages_ms'].get(s, float('nan')):13.2f}" for n in names))
-    lines.append(f"{'per keyframe':20s}" + "".join(f"{r['variants'][n]['per_keyframe_ms']:13.2f}" for n in names))
-    lines.append(f"{'per keyframe p95':20s}" + "".join(f"{r['variants'][n]['per_keyframe_p95_ms']:13.2f}" for n in names))
+    rows = [(s, lambda v, s=s: v["stages_ms"].get(s, float("nan"))) for s in stages]
+    rows += [("per keyframe (wall)", lambda v: v["per_keyframe_ms"]), ("per keyframe p95", lambda v: v["per_keyframe_p95_ms"])]
+    for label, get in rows:
+        lines.append(f"{label:20s}" + "".join(f"{get(r['variants'][n]):{w}.2f}" for n in names))
     lines.append(f"decode per frame (not per keyframe): {r['decode_per_frame']['median_ms']:.1f} ms median")
+    if "landmarks_beside_over_after" in r:
+        lines.append(f"landmarks beside / after the prediction (edge int8): {r['landmarks_beside_over_after']:.2f}")
     lines.append(f"int8 / fp32 per keyframe: {r['int8_over_fp32']:.2f}" +
                  (f"; edge int8 / paper-size fp32: {r['edge_int8_over_paper_fp32']:.3f}"
                   if "edge_int8_over_paper_fp32" in r else ""))

@@ -22,6 +22,7 @@ Poses `world_T_cam` (metres, OpenCV axes). Frames without a valid pose are skipp
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
@@ -88,6 +89,25 @@ class _KF:
     feats_chw: np.ndarray
 
 
+_WORKER: Optional[ThreadPoolExecutor] = None
+
+
+def _landmark_worker() -> ThreadPoolExecutor:
+    """One background thread for the landmark stage. ORB, matching and the onnxruntime and
+    Open3D calls release the GIL, so the landmarks of a keyframe run beside its hint render and
+    prediction on the other core instead of after them (`bench pipeline` measures the effect)."""
+    global _WORKER
+    if _WORKER is None:
+        _WORKER = ThreadPoolExecutor(1, thread_name_prefix="landmarks")
+    return _WORKER
+
+
+def _join(job, t: dict) -> None:
+    """Wait for a landmark job (re-raising its error) and record its own time."""
+    if job is not None:
+        t["landmarks"] = job.result()[0]
+
+
 class DepthPipeline:
     """Feed frames in order with `process`; returns a `Keyframe` for each predicted keyframe
     (poses in the session's world frame). `tsdf` is the map to render hints from and fuse into
@@ -95,7 +115,7 @@ class DepthPipeline:
 
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
                  keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
-                 stored_markers: Optional[dict] = None, landmarks=None):
+                 stored_markers: Optional[dict] = None, landmarks=None, landmarks_alongside: bool = True):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -128,8 +148,11 @@ class DepthPipeline:
         self.marker_alignment: Optional[dict] = None
         # optional `visual_reloc.LandmarkBuilder`: every keyframe's features are triangulated
         # into the session's landmarks (stage "landmarks") and, before an alignment, handed
-        # to the aligner
+        # to the aligner; once nothing waits for them they are made beside the hint render and
+        # prediction (`landmarks_alongside=False`: after, in the same thread, the baseline that
+        # `bench pipeline` compares with)
         self.landmarks = landmarks
+        self.landmarks_alongside = landmarks_alongside
 
     def process(self, frame: Frame) -> Optional[Keyframe]:
         st = self.stats
@@ -145,7 +168,7 @@ class DepthPipeline:
         T = np.asarray(frame.world_T_cam, np.float64)
         if self.marker is not None and self.marker.wants_more:
             self._observe_marker(frame, T)
-        t0 = time.perf_counter()
+        t0 = t_start = time.perf_counter()
         self.buffer.tracking()
         is_kf = self.buffer.is_keyframe(T)
         t["keyframe"] = (time.perf_counter() - t0) * 1000
@@ -165,22 +188,34 @@ class DepthPipeline:
         if self.keep_keyframes:
             self.kept.append(_KF(frame.frame_id, T, prep, feats))
         t["keyframe"] += (time.perf_counter() - t0) * 1000
+        job = None
         if self.landmarks is not None:          # every keyframe, also one without sources yet
-            self._observe_features(frame, T, t)
+            if self.map_T_session is None or not self.landmarks_alongside:   # an aligner may accept on them
+                self._observe_features(frame, T, t)
+            else:                               # nothing waits for them: alongside hint and predict
+                job = _landmark_worker().submit(self._add_landmarks, frame, T)
         if not sources:
+            _join(job, t)
             st.no_sources += 1
             return None
         src_poses, src_feats = [p for p, _ in sources], [x for _, x in sources]
-        kf = self._predict(frame.frame_id, prep, feats, T, src_feats, src_poses,
-                           hint=self.mode != "no-hint" and self.map_T_session is not None,
-                           min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed
-                           else 0.0, t=t)
-        self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))
+        try:
+            kf = self._predict(frame.frame_id, prep, feats, T, src_feats, src_poses,
+                               hint=self.mode != "no-hint" and self.map_T_session is not None,
+                               min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed
+                               else 0.0, t=t)
+            self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))
+        except BaseException:
+            if job is not None:
+                job.exception()                 # let it finish; the prediction's error is the one raised
+            raise
+        _join(job, t)
         st.predicted += 1
         for k, v in t.items():
             if k != "encoder":
                 st.add_time(k, v)
-        st.keyframe_total_ms.append(sum(t.values()))
+        # wall clock, not the sum of the stages: the landmarks may have run beside the others
+        st.keyframe_total_ms.append((time.perf_counter() - t_start) * 1000)
         st.hint_coverage.append(kf.hint_coverage)
         return kf
 
@@ -214,15 +249,19 @@ class DepthPipeline:
         """Triangulate the keyframe's features into the session's landmarks; before an
         alignment, give them to the aligner (a visual aligner can accept here, so this very
         keyframe already gets the stored map's hint)."""
-        t0 = time.perf_counter()
-        features = self.landmarks.add_keyframe(frame.rgb_hw3, frame.K_33, T)
-        t["landmarks"] = (time.perf_counter() - t0) * 1000
+        t["landmarks"], features = self._add_landmarks(frame, T)
         if self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe"):
             t0 = time.perf_counter()
             self.aligner.observe(features)
             if self.aligner.accepted is not None:
                 self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "visual")
             t["relocalise"] = (time.perf_counter() - t0) * 1000
+
+    def _add_landmarks(self, frame: Frame, T: np.ndarray):
+        """(ms, features): the keyframe's features triangulated into the session's landmarks."""
+        t0 = time.perf_counter()
+        features = self.landmarks.add_keyframe(frame.rgb_hw3, frame.K_33, T)
+        return (time.perf_counter() - t0) * 1000, features
 
     def _observe_marker(self, frame: Frame, T: np.ndarray) -> None:
         t0 = time.perf_counter()

@@ -172,8 +172,9 @@ def test_eval_model_scores_every_mode(room, tmp_path):
 
 
 def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
-    """`bench pipeline`: per-stage medians for edge int8 and fp32 from the same run, their ratio,
-    and the machine it ran on, printed and in the JSON."""
+    """`bench pipeline`: per-stage medians for edge int8 and fp32 and for int8 with the landmarks
+    after the prediction (the baseline of running them beside it), from the same run, the
+    ratios, and the machine it ran on, printed and in the JSON."""
     out = tmp_path / "b.json"
     r = subprocess.run([sys.executable, "-m", "edge_app.cli", "bench", "pipeline", "--dataset", str(room.path),
                         "--repeats", "1", "-q", "--json", str(out)], capture_output=True, text=True, timeout=300)
@@ -181,7 +182,10 @@ def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
     assert "per keyframe" in r.stdout and "int8 / fp32" in r.stdout and "machine: " in r.stdout
     res = json.loads(out.read_text())
     v = res["variants"]
-    assert set(v) == {"edge-int8", "edge-fp32"} and res["machine"]["cores"] >= 1
+    assert set(v) == {"edge-int8", "edge-fp32", "edge-int8-lm-after"} and res["machine"]["cores"] >= 1
+    assert res["landmarks_beside_over_after"] == pytest.approx(
+        v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-lm-after"]["per_keyframe_ms"], abs=1e-3)
+    assert v["edge-int8"]["keyframes"] == v["edge-int8-lm-after"]["keyframes"]
     for name in v:
         assert v[name]["keyframes"] >= 3
         assert all(v[name]["stages_ms"][s] > 0 for s in ("encoder", "hint_render", "predict", "fusion", "landmarks"))
@@ -251,3 +255,28 @@ def test_record_in_manifest_keeps_the_files_valid_and_compares_the_precisions(tm
     DepthModel(d, "int8")                                   # the sha256 entries still match
     with pytest.raises(ValueError, match="metrics name"):
         record_in_manifest(d, "../x", "int8", [], "a room")
+
+
+def test_landmarks_beside_the_prediction_are_the_landmarks_after_it(room, model):
+    """The landmark stage in its background thread builds exactly what it builds in line, and
+    the depths do not change; its errors still reach the caller."""
+    from edge_app.visual_reloc import LandmarkBuilder
+    frames = _frames(room)[:24]
+    out = {}
+    for alongside in (True, False):
+        pipe = DepthPipeline(model, "incremental", landmarks=LandmarkBuilder(), landmarks_alongside=alongside)
+        kfs = [k for k in map(pipe.process, frames) if k is not None]
+        out[alongside] = (kfs, pipe.landmarks.landmarks, pipe.stats.summary())
+    (a, la, sa), (b, lb, sb) = out[True], out[False]
+    assert len(a) == len(b) >= 3 and all(np.array_equal(x.depth_hw, y.depth_hw) for x, y in zip(a, b))
+    assert len(la.points_n3) > 0 and np.array_equal(la.points_n3, lb.points_n3)
+    assert np.array_equal(la.desc_n32, lb.desc_n32)
+    assert sa["stages_ms"]["landmarks"]["median"] > 0 and sa["per_keyframe_ms"]["median"] > 0
+
+    class Broken(LandmarkBuilder):
+        def add_keyframe(self, *a):
+            raise RuntimeError("feature extractor failed")
+    pipe = DepthPipeline(model, "incremental", landmarks=Broken())
+    with pytest.raises(RuntimeError, match="feature extractor failed"):
+        for f in frames:
+            pipe.process(f)
