@@ -77,6 +77,25 @@ def match_scores(cur_grey_hw: np.ndarray, src_grey_hw: np.ndarray, depth_hw: np.
     return out
 
 
+def _checked_scales(scales: Sequence[float]) -> np.ndarray:
+    scales = np.asarray(scales, np.float64)
+    if scales.ndim != 1 or len(scales) < 3 or (scales <= 0).any() or not (scales.min() < 1 < scales.max()):
+        raise ValueError("scales must be at least three positive factors on both sides of 1")
+    return scales
+
+
+def _posed_frames(seq, buf: KeyframeBuffer, frames: Optional[int], progress: Optional[Callable], desc: str):
+    """(frame, world_T_cam) of the frames with a valid pose (the first `frames`); the others
+    count as lost in `buf`, as in the pipeline."""
+    n = len(seq) if frames is None else min(frames, len(seq))
+    for i in (progress(range(n), total=n, desc=desc) if progress else range(n)):
+        f = seq.read(i)
+        if not f.has_valid_pose:
+            buf.lost()
+            continue
+        yield f, np.asarray(f.world_T_cam, np.float64)
+
+
 def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT_SCALES,
                       frames: Optional[int] = None, progress: Optional[Callable] = None) -> dict:
     """{"keyframes": [{frame_id, best_scale (median over sources), flagged, sources: [{frame_id,
@@ -84,19 +103,11 @@ def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT
     ...} for a dataset with ground-truth depth (the first `frames` frames if given).
     geometry_abs_rel = mean |best_scale - 1|: the Abs Rel of the ground truth scaled per keyframe
     to what its images agree on."""
-    scales = np.asarray(scales, np.float64)
-    if scales.ndim != 1 or len(scales) < 3 or (scales <= 0).any() or not (scales.min() < 1 < scales.max()):
-        raise ValueError("scales must be at least three positive factors on both sides of 1")
+    scales = _checked_scales(scales)
     i1 = int(np.argmin(np.abs(np.log(scales))))
     buf = KeyframeBuffer()
     rows = []
-    n = len(seq) if frames is None else min(frames, len(seq))
-    for i in (progress(range(n), total=n, desc="consistency") if progress else range(n)):
-        f = seq.read(i)
-        if not f.has_valid_pose:
-            buf.lost()
-            continue
-        T = np.asarray(f.world_T_cam, np.float64)
+    for f, T in _posed_frames(seq, buf, frames, progress, "consistency"):
         buf.tracking()
         is_kf = buf.is_keyframe(T)
         if not is_kf and not buf.needs_padding(n_sources):
@@ -145,16 +156,10 @@ def pairwise_scales(seq, scales: Sequence[float] = DEFAULT_SCALES, frames: Optio
     DVMVS keyframe with ground truth. Where one keyframe's best scale is far from 1 for some
     columns and near 1 for others, its pose disagrees with those frames' poses (the relative
     pose is wrong), not with its own depth."""
-    scales = np.asarray(scales, np.float64)
+    scales = _checked_scales(scales)
     buf = KeyframeBuffer()
     kfs = []
-    n = len(seq) if frames is None else min(frames, len(seq))
-    for i in (progress(range(n), total=n, desc="keyframes") if progress else range(n)):
-        f = seq.read(i)
-        if not f.has_valid_pose:
-            buf.lost()
-            continue
-        T = np.asarray(f.world_T_cam, np.float64)
+    for f, T in _posed_frames(seq, buf, frames, progress, "keyframes"):
         if not buf.offer(f.frame_id, T) or f.depth_hw is None:
             continue
         wh = _work_wh(f.rgb_hw3)
