@@ -82,8 +82,33 @@ def calibration_feeds(encoder_path: Path, seqs, n_sources: int, n: int) -> list[
     return feeds
 
 
-def quantise(fp32_path: Path, int8_path: Path, feeds: list[dict]) -> dict:
-    """Static QDQ int8 (uint8 activations, int8 per-channel weights) of one graph."""
+def output_head_convs(model) -> list[str]:
+    """Names of the convolutions nearest the graph outputs (walking back through other ops): the
+    layers whose rounding moves the output directly."""
+    producer = {o: n for n in model.graph.node for o in n.output}
+    found, seen = [], set()
+    todo = [o.name for o in model.graph.output]
+    while todo:
+        n = producer.get(todo.pop())
+        if n is None or n.name in seen:
+            continue
+        seen.add(n.name)
+        if n.op_type == "Conv":
+            found.append(n.name)
+        else:
+            todo.extend(n.input)
+    return found
+
+
+def quantise(fp32_path: Path, int8_path: Path, feeds: list[dict], reduce_range: bool = True,
+             keep_output_head: bool = True) -> dict:
+    """Static QDQ int8 (uint8 activations, int8 per-channel weights) of one graph.
+    `reduce_range`: weights in 7 bits, so that onnxruntime's uint8 x int8 kernels on CPUs without
+    VNNI (AVX2 only) cannot saturate their 16-bit pair sums and every CPU computes the same.
+    `keep_output_head`: the convolutions that produce the outputs stay fp32. Measured on the
+    step-3978 model (2026-12-17, AMD EPYC, AVX2): mean |log int8 - log fp32| per keyframe 0.0118
+    (room 9000) / 0.0173 (7-Scenes dev) with 8-bit weights, 0.0105 / 0.0109 with 7-bit ones,
+    0.0082 / 0.0086 with the head in fp32 too, at the same predict time."""
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -98,6 +123,7 @@ def quantise(fp32_path: Path, int8_path: Path, feeds: list[dict]) -> dict:
     # more than int8 arithmetic saves (measured: int8 predict 1.25x fp32 with them quantised)
     keep_fp32 = [n.name for n in m.graph.node
                  if n.op_type == "MatMul" or (n.op_type == "Conv" and len(n.input) > 1 and weights.get(n.input[1]) == 5)]
+    head = output_head_convs(m) if keep_output_head else []
 
     class Reader(CalibrationDataReader):
         def __init__(self):
@@ -108,9 +134,19 @@ def quantise(fp32_path: Path, int8_path: Path, feeds: list[dict]) -> dict:
 
     quantize_static(str(pre), str(int8_path), Reader(), quant_format=QuantFormat.QDQ,
                     activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                    op_types_to_quantize=["Conv"], nodes_to_exclude=keep_fp32)
+                    op_types_to_quantize=["Conv"], nodes_to_exclude=keep_fp32 + head, reduce_range=reduce_range)
     pre.unlink()
-    return {"kept_fp32": ["GridSample", "MatMul", "Conv3d (matching and Hint MLPs)", "all non-Conv ops"]}
+    return {"kept_fp32": ["GridSample", "MatMul", "Conv3d (matching and Hint MLPs)", "all non-Conv ops"]
+            + [f"output head {h}" for h in head], "reduce_range": reduce_range}
+
+
+def quantisation_entry(qinfo: dict, calibration: dict) -> dict:
+    """The manifest's "quantisation": settings, calibration and what stayed fp32 per graph."""
+    rr = qinfo["predict"]["reduce_range"]
+    return {"format": "QDQ", "activations": "uint8",
+            "weights": "int8 per-channel" + (", 7-bit range (reduce_range)" if rr else ""), "reduce_range": rr,
+            "calibration": calibration, "kept_fp32": qinfo["predict"]["kept_fp32"],
+            "kept_fp32_encoder": qinfo["encoder"]["kept_fp32"]}
 
 
 def time_session(path: Path, feeds: dict, runs: int = 15, threads: int = 2) -> float:
@@ -160,9 +196,7 @@ def build_model_folder(net: DoubleTake, out: Path, calib_seqs: list, calib_sampl
         "files": {p: {g: {"path": f.name, "sha256": sha256_file(f), "bytes": f.stat().st_size}
                       for g, f in fs.items()} for p, fs in files.items()},
         "io": io,
-        "quantisation": {"format": "QDQ", "activations": "uint8", "weights": "int8 per-channel",
-                         "calibration": {**(calib_info or {}), "samples": calib_samples},
-                         "kept_fp32": qinfo["predict"]["kept_fp32"]},
+        "quantisation": quantisation_entry(qinfo, {**(calib_info or {}), "samples": calib_samples}),
         "training": training or {},
         "metrics": {},
     }

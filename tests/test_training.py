@@ -311,3 +311,38 @@ def test_camera_augmentation_blurs_adds_noise_and_is_reproducible():
     noisy = [_jitter(np.random.default_rng([6, k]), camera=True)(flat)[..., 0].std() for k in range(20)]
     plain = [_jitter(np.random.default_rng([6, k]))(flat)[..., 0].std() for k in range(20)]
     assert max(noisy) > 0.5 and max(plain) == 0
+
+
+def test_requantise_rewrites_the_int8_graphs_from_the_fp32_ones(synth_root, tmp_path):
+    """`models.requantise`: new int8 graphs (7-bit weights, the output convolutions in fp32)
+    from a model folder's fp32 graphs, their sha256 in the manifest, the fp32 files untouched,
+    and the int8 metrics of the old files set aside."""
+    import onnx
+    from edge_app.depth_model import DepthModel, sha256_file
+    from models.network import CONFIGS, DoubleTake
+    from models.package import build_model_folder, output_head_convs
+    from models.requantise import requantise
+    torch.manual_seed(3)
+    out = tmp_path / "m"
+    build_model_folder(DoubleTake(CONFIGS["edge"]).eval(), out, [load_sequence(synth_root / "scene_01000")],
+                       calib_samples=4, training={"test": True})
+    m = json.loads((out / "manifest.json").read_text())
+    m["metrics"] = {"room_int8": {"no-hint": {"abs_rel": 0.1}}, "room_fp32": {"no-hint": {"abs_rel": 0.1}}}
+    (out / "manifest.json").write_text(json.dumps(m))
+    fp32 = {g: sha256_file(out / f"{g}.fp32.onnx") for g in ("encoder", "predict")}
+    (out / "predict.int8.onnx").write_bytes(b"an old int8 file")       # replaced, not checked
+    requantise(out, synth_root, calib_scenes=2, calib_samples=4, log=lambda *a: None)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["quantisation"]["reduce_range"] is True and m["quantisation"]["requantised_from_fp32"]
+    assert "room_int8" not in m["metrics"] and "room_fp32" in m["metrics"] and "room_int8" in m["metrics_previous_int8"]
+    assert {g: sha256_file(out / f"{g}.fp32.onnx") for g in fp32} == fp32
+    assert m["latency_ms_2_threads"]["int8"]["predict_ms"] > 0 and m["latency_ms_2_threads"]["machine"]["cores"] >= 1
+    DepthModel(out, "int8")                                              # the new sha256 entries match
+    g = onnx.load(str(out / "predict.int8.onnx"))
+    producer = {o: n.op_type for n in g.graph.node for o in n.output}
+    weight_from = {n.name: producer.get(n.input[1]) for n in g.graph.node if n.op_type == "Conv"}
+    head = output_head_convs(onnx.load(str(out / "predict.fp32.onnx")))
+    assert head and all(weight_from[h] != "DequantizeLinear" for h in head)          # fp32 weights
+    assert sum(v == "DequantizeLinear" for v in weight_from.values()) > 10            # the rest is int8
+    with pytest.raises(ValueError, match="splits.json"):
+        requantise(out, tmp_path, log=lambda *a: None)
