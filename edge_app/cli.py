@@ -238,6 +238,16 @@ def cmd_eval_hints(args) -> int:
     return 0
 
 
+def cmd_eval_int8(args) -> int:
+    from .datasets import open_sequence
+    from .model_eval import compare_precisions, format_precisions
+    res = compare_precisions(open_sequence(args.dataset), args.model, frames=args.frames, threads=args.threads,
+                             progress=None if args.quiet else _progress)
+    print(format_precisions(res))
+    _write_json(args.json, {"dataset": str(args.dataset), **res})
+    return 0
+
+
 def cmd_eval_consistency(args) -> int:
     from .consistency import check_consistency, format_consistency_table
     from .datasets import open_sequence
@@ -481,6 +491,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
     p.add_argument("--wrong-scale", type=float, default=1.25, help="the wrong hints are the ground truth times and divided by this")
     p.add_argument("--confidences", default="0.05,0.5", help="comma-separated hint confidences in (0, 1]")
+    p.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+    p.add_argument("--json", default=None)
+
+    p = add(ev, "int8", cmd_eval_int8, "how far the int8 graphs' depth is from the fp32 graphs' on this CPU, "
+            "per keyframe of a dataset (int8 kernels differ between CPUs: run it on a new one)")
+    p.add_argument("--dataset", required=True, help="a dataset with depth (its keyframes are compared)")
+    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
     p.add_argument("--json", default=None)

@@ -67,6 +67,42 @@ def format_split_table(split: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def compare_precisions(seq, model_dir, frames=None, threads: int = 2, progress=None) -> dict:
+    """How far the int8 graphs' depth is from the fp32 graphs' on this CPU: per DVMVS keyframe
+    (past-only sources, each precision with its own encoder features, as at run time) the mean
+    and the mean absolute difference of log depth (natural log, metres), over a dataset's
+    keyframes with ground truth (which is not used). int8 kernels differ between CPUs; this is
+    the check to run on a new one."""
+    import numpy as np
+    from .hint_probe import keyframes_with_sources
+    logs = {}
+    for prec in ("fp32", "int8"):
+        model = DepthModel(model_dir, prec, threads=threads)
+        logs[prec] = {f.frame_id: np.log(model.predict(prep, feats, sf, T, sp)) for f, prep, feats, T, sf, sp
+                      in keyframes_with_sources(seq, model, frames, progress, desc=prec)}
+    ids = [i for i in logs["fp32"] if i in logs["int8"]]
+    if not ids:
+        raise ValueError("no keyframe with sources and ground truth to compare")
+    rows = [{"frame_id": i, "mean_abs_dlog": float(np.abs(logs["int8"][i] - logs["fp32"][i]).mean()),
+             "mean_dlog": float((logs["int8"][i] - logs["fp32"][i]).mean())} for i in ids]
+    worst = max(rows, key=lambda r: r["mean_abs_dlog"])
+    return {"model": str(model_dir), "machine": machine_info(), "keyframes": len(rows), "per_keyframe": rows,
+            "mean_abs_dlog": float(np.mean([r["mean_abs_dlog"] for r in rows])),
+            "mean_dlog": float(np.mean([r["mean_dlog"] for r in rows])),
+            "worst": {"frame_id": worst["frame_id"], "mean_abs_dlog": worst["mean_abs_dlog"]}}
+
+
+def format_precisions(res: dict) -> str:
+    from .machine import format_machine
+    w = res["worst"]
+    return "\n".join([
+        f"int8 vs fp32 depth of {res['model']} on {res['keyframes']} keyframes (log depth, per keyframe):",
+        f"  mean |log int8 - log fp32|  {res['mean_abs_dlog']:.4f}  (worst keyframe {w['frame_id']}: {w['mean_abs_dlog']:.4f})",
+        f"  mean  log int8 - log fp32   {res['mean_dlog']:+.4f}  (int8 about {100 * res['mean_dlog']:+.2f} % farther; "
+        "negative = nearer)",
+        format_machine(res["machine"])])
+
+
 def record_in_manifest(model_dir, name: str, precision: str, results: list[dict], dataset: str) -> str:
     """Write `results` into the model folder's manifest as metrics["<name>_<precision>"] (the
     manifest's sha256 entries cover the ONNX files only, so this does not invalidate them)."""

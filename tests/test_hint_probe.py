@@ -57,3 +57,21 @@ def test_cli_prints_the_table_and_writes_json(room, tmp_path):
     assert "correct @ 0.5" in r.stdout and "vs none" in r.stdout
     res = json.loads(out.read_text())
     assert res["cases"]["no hint"]["frames"] == res["keyframes"] >= 1
+
+
+def test_eval_int8_compares_the_shipped_precisions_on_this_cpu(room, tmp_path):
+    """`eval int8`: per keyframe, how far int8 depth is from fp32 depth (each with its own
+    features, as at run time); small for the shipped files (7-bit weights: no saturation on any
+    x86 CPU), with the machine it ran on."""
+    out = tmp_path / "p.json"
+    r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "int8", "--dataset", str(room.path),
+                        "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "mean |log int8 - log fp32|" in r.stdout and "machine: " in r.stdout
+    res = json.loads(out.read_text())
+    assert res["keyframes"] == len(res["per_keyframe"]) >= 5
+    assert abs(res["mean_dlog"]) <= res["mean_abs_dlog"]
+    assert res["worst"]["mean_abs_dlog"] == max(k["mean_abs_dlog"] for k in res["per_keyframe"])
+    # measured 2026-12-17 (AMD EPYC, AVX2): .0068, worst keyframe .0115; the 8-bit files of
+    # 2026-12-14 gave .0100, worst .0253 here
+    assert 0 < res["mean_abs_dlog"] < 0.012 and res["worst"]["mean_abs_dlog"] < 0.02
