@@ -106,9 +106,9 @@ def quantise(fp32_path: Path, int8_path: Path, feeds: list[dict], reduce_range: 
     `reduce_range`: weights in 7 bits, so that onnxruntime's uint8 x int8 kernels on CPUs without
     VNNI (AVX2 only) cannot saturate their 16-bit pair sums and every CPU computes the same.
     `keep_output_head`: the convolutions that produce the outputs stay fp32. Measured on the
-    step-3978 model (2026-12-17, AMD EPYC, AVX2): mean |log int8 - log fp32| per keyframe 0.0118
-    (room 9000) / 0.0173 (7-Scenes dev) with 8-bit weights, 0.0105 / 0.0109 with 7-bit ones,
-    0.0082 / 0.0086 with the head in fp32 too, at the same predict time."""
+    step-3978 model (2026-12-17, AMD EPYC, AVX2, `edge-app eval int8`): mean |log int8 - log
+    fp32| per keyframe .0115 (room 9000) / .0198 (7-Scenes dev) with 8-bit weights, .0083 / .0083
+    with 7-bit ones and the heads in fp32, at the same predict time."""
     import onnx
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
