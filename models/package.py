@@ -104,7 +104,7 @@ def quantise(fp32_path: Path, int8_path: Path, feeds: list[dict], reduce_range: 
              keep_output_head: bool = True) -> dict:
     """Static QDQ int8 (uint8 activations, int8 per-channel weights) of one graph.
     `reduce_range`: weights in 7 bits, so that onnxruntime's uint8 x int8 kernels on CPUs without
-    VNNI (AVX2 only) cannot saturate their 16-bit pair sums and every CPU computes the same.
+    VNNI (AVX2 only) cannot saturate their 16-bit pair sums and every CPU should compute the same.
     `keep_output_head`: the convolutions that produce the outputs stay fp32. Measured on the
     step-3978 model (2026-12-17, AMD EPYC, AVX2, `edge-app eval int8`): mean |log int8 - log
     fp32| per keyframe .0115 (room 9000) / .0198 (7-Scenes dev) with 8-bit weights, .0083 / .0083
