@@ -9,9 +9,9 @@ The same int8 file then computes different depth on different CPUs: the shipped 
 int8 model scored Abs Rel +0.38 % against fp32 on the 7-Scenes dev frames on the machine that
 recorded it, +2.3 % on an AMD EPYC with AVX2 only (2026-12-17). With 7-bit weights
 (`reduce_range`, the default here and in `models.package`) a pair cannot saturate, so every
-x86 CPU should compute the same integers (measured on AVX2 only); the convolutions that produce each graph's output stay fp32
-(see `models.package.quantise`). Calibration is that of `models.package` (the first `--calib-scenes` training rooms
-of DIR). The manifest gets the new files' sha256 and sizes, the quantisation settings and the
+x86 CPU should compute the same integers (measured on AVX2 only); the convolutions that produce
+each graph's output stay fp32 (see `models.package.quantise`). Calibration is that of
+`models.package` (the first `--calib-scenes` training rooms of DIR). The manifest gets the new files' sha256 and sizes, the quantisation settings and the
 latency on this machine; int8 metrics measured with the old files move to
 `metrics_previous_int8` and have to be recorded again (`edge-app eval model --record NAME`).
 """
