@@ -193,6 +193,14 @@ def _default_model_dir() -> Path:
     return DEFAULT_MODEL_DIR
 
 
+def _model_options(p, precision: bool = True) -> None:
+    """--model, --precision and --threads: the options of every command that runs the depth model."""
+    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
+    if precision:
+        p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+
+
 def cmd_eval_model(args) -> int:
     from .datasets import open_sequence
     from .depth_model import DepthModel
@@ -469,13 +477,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = add(ev, "model", cmd_eval_model, "run the depth model through the pipeline on a dataset with "
             "ground truth and score every predicted keyframe, per mode")
     p.add_argument("--dataset", required=True)
-    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
-    p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
+    _model_options(p)
     p.add_argument("--modes", default="no-hint,incremental,revisit,offline",
                    help="comma-separated, from no-hint, incremental, revisit (after incremental), offline")
     p.add_argument("--keep", default=None, help="keep each mode's outputs under this folder")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
     p.add_argument("--consistency", action="store_true",
                    help="also score each mode separately over the keyframes whose images agree with the "
                         "ground truth and poses and over those `eval consistency` flags")
@@ -487,20 +493,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = add(ev, "hints", cmd_eval_hints, "how the depth model responds to hints of known quality: ground "
             "truth, and ground truth too far and too near, each at a low and a high confidence, against no hint")
     p.add_argument("--dataset", required=True)
-    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
-    p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
+    _model_options(p)
     p.add_argument("--wrong-scale", type=float, default=1.25, help="the wrong hints are the ground truth times and divided by this")
     p.add_argument("--confidences", default="0.05,0.5", help="comma-separated hint confidences in (0, 1]")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
     p.add_argument("--json", default=None)
 
     p = add(ev, "int8", cmd_eval_int8, "how far the int8 graphs' depth is from the fp32 graphs' on this CPU, "
             "per keyframe of a dataset (int8 kernels differ between CPUs: run it on a new one)")
     p.add_argument("--dataset", required=True, help="a dataset with depth (its keyframes are compared)")
-    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
+    _model_options(p, precision=False)       # it runs both
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
     p.add_argument("--json", default=None)
 
     p = add(ev, "consistency", cmd_eval_consistency, "do the poses, images and ground-truth depth agree? per "
@@ -521,9 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", type=int, default=100, help="first frame of the revisit")
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--seed", type=int, default=0, help="seed of the random session transforms")
-    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
-    p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+    _model_options(p)
     p.add_argument("--keep", default=None, help="keep every run's outputs under this folder")
     p.add_argument("--json", default=None)
 
@@ -534,9 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--location", required=True, help="the map's location name")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--maps", default=None, help="maps root (default ~/.local/share/edge-app/maps or $EDGE_APP_MAPS)")
-    p.add_argument("--model", default=str(_default_model_dir()), help="model folder (default: the shipped edge model)")
-    p.add_argument("--precision", choices=["int8", "fp32"], default="int8")
-    p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
+    _model_options(p)
     p.add_argument("--frames", type=int, default=None, help="only the first N frames (sim: frames to render)")
     p.add_argument("--faults", default="", help="simulated-camera faults, e.g. drop=0.05,nan_pose=0.02")
     p.add_argument("--seed", type=int, default=0, help="fault seed")

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .frame import scale_K
-from .keyframes import KeyframeBuffer
+from .keyframes import KeyframeBuffer, posed_frames
 
 DEFAULT_SCALES = tuple(float(s) for s in np.exp(np.linspace(np.log(0.6), np.log(1.6), 41)))
 # a keyframe is flagged when its sources agree on a depth this far (relative) from the truth
@@ -84,18 +84,6 @@ def _checked_scales(scales: Sequence[float]) -> np.ndarray:
     return scales
 
 
-def _posed_frames(seq, buf: KeyframeBuffer, frames: Optional[int], progress: Optional[Callable], desc: str):
-    """(frame, world_T_cam) of the frames with a valid pose (the first `frames`); the others
-    count as lost in `buf`, as in the pipeline."""
-    n = len(seq) if frames is None else min(frames, len(seq))
-    for i in (progress(range(n), total=n, desc=desc) if progress else range(n)):
-        f = seq.read(i)
-        if not f.has_valid_pose:
-            buf.lost()
-            continue
-        yield f, np.asarray(f.world_T_cam, np.float64)
-
-
 def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT_SCALES,
                       frames: Optional[int] = None, progress: Optional[Callable] = None) -> dict:
     """{"keyframes": [{frame_id, best_scale (median over sources), flagged, sources: [{frame_id,
@@ -107,8 +95,7 @@ def check_consistency(seq, n_sources: int = 4, scales: Sequence[float] = DEFAULT
     i1 = int(np.argmin(np.abs(np.log(scales))))
     buf = KeyframeBuffer()
     rows = []
-    for f, T in _posed_frames(seq, buf, frames, progress, "consistency"):
-        buf.tracking()
+    for f, T in posed_frames(seq, buf, frames, progress, "consistency"):
         is_kf = buf.is_keyframe(T)
         if not is_kf and not buf.needs_padding(n_sources):
             continue
@@ -159,7 +146,7 @@ def pairwise_scales(seq, scales: Sequence[float] = DEFAULT_SCALES, frames: Optio
     scales = _checked_scales(scales)
     buf = KeyframeBuffer()
     kfs = []
-    for f, T in _posed_frames(seq, buf, frames, progress, "keyframes"):
+    for f, T in posed_frames(seq, buf, frames, progress, "keyframes"):
         if not buf.offer(f.frame_id, T) or f.depth_hw is None:
             continue
         wh = _work_wh(f.rgb_hw3)

@@ -20,7 +20,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .depth_model import DepthModel
-from .keyframes import KeyframeBuffer
+from .keyframes import KeyframeBuffer, posed_frames
 from .metrics import depth_metrics, mean_metrics, sample_at_size
 
 # confidences within what training hints carry (TSDF weights: median 0.04-0.09, 95th
@@ -42,15 +42,11 @@ def keyframes_with_sources(seq, model: DepthModel, frames: Optional[int] = None,
                            progress: Optional[Callable] = None, desc: str = "hint probe"):
     """Yield (frame, prepared, feats, world_T_cam, src_feats, src_poses) for every DVMVS keyframe
     of `seq` with ground-truth depth, with the sources the pipeline would give it (past only,
-    the first keyframes padded with recent frames)."""
+    the first keyframes padded with recent frames; frames without depth still count as
+    keyframes and sources, as at run time)."""
     S = model.sources
     buf = KeyframeBuffer()
-    n = len(seq) if frames is None else min(frames, len(seq))
-    for i in (progress(range(n), total=n, desc=desc) if progress else range(n)):
-        f = seq.read(i)
-        if not f.has_valid_pose or f.depth_hw is None:
-            continue
-        T = np.asarray(f.world_T_cam, np.float64)
+    for f, T in posed_frames(seq, buf, frames, progress, desc):
         is_kf = buf.is_keyframe(T)
         if not is_kf and not buf.needs_padding(S):
             continue
@@ -59,8 +55,8 @@ def keyframes_with_sources(seq, model: DepthModel, frames: Optional[int] = None,
         if not is_kf:                       # pads the sources of the first keyframes, as at run time
             buf.pad(T, feats, S)
             continue
-        sources = buf.take(i, T, feats, S)
-        if sources:
+        sources = buf.take(f.frame_id, T, feats, S)
+        if sources and f.depth_hw is not None:
             yield f, prep, feats, T, [x for _, x in sources], [p for p, _ in sources]
 
 

@@ -6,7 +6,7 @@ the training-set builder, so both choose keyframes and sources the same way.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -125,3 +125,18 @@ class KeyframeBuffer:
 
     def __len__(self) -> int:
         return len(self.poses)
+
+
+def posed_frames(seq, buf: KeyframeBuffer, frames: Optional[int] = None, progress: Optional[Callable] = None,
+                 desc: str = "frames"):
+    """Yield (frame, world_T_cam as float64) for the frames of `seq` (the first `frames`) with a
+    valid pose, telling `buf` about each as the pipeline does (`tracking`, or `lost` for a frame
+    without a pose), for the offline tools that replay the pipeline's keyframe rule."""
+    n = len(seq) if frames is None else min(frames, len(seq))
+    for i in (progress(range(n), total=n, desc=desc) if progress else range(n)):
+        f = seq.read(i)
+        if not f.has_valid_pose:
+            buf.lost()
+            continue
+        buf.tracking()
+        yield f, np.asarray(f.world_T_cam, np.float64)

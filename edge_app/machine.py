@@ -2,9 +2,9 @@
 
 The same shipped model's predict graph took 58-65 ms per keyframe in `bench pipeline` on the
 machines of 2026-12-14/15 and 117 ms on the AMD EPYC (AVX2, no AVX-512, no VNNI) of 2026-12-17,
-where the int8 graph was no faster than the fp32 one. So every benchmark prints this line and
-stores it in its JSON; the instruction-set extensions listed are those that onnxruntime's
-fp32 and int8 kernels are specialised for.
+where the int8 graph took 0.96-1.07x the fp32 one's time (0.79x on the earlier machines). So
+every benchmark prints this line and stores it in its JSON; the instruction-set extensions
+listed are those that onnxruntime's fp32 and int8 kernels are specialised for.
 """
 from __future__ import annotations
 

@@ -260,13 +260,23 @@ def test_record_in_manifest_keeps_the_files_valid_and_compares_the_precisions(tm
 def test_landmarks_beside_the_prediction_are_the_landmarks_after_it(room, model):
     """The landmark stage in its background thread builds exactly what it builds in line, and
     the depths do not change; its errors still reach the caller."""
+    import threading
     from edge_app.visual_reloc import LandmarkBuilder
+
+    class Recording(LandmarkBuilder):
+        def add_keyframe(self, *a):
+            self.threads.append(threading.current_thread().name)
+            return super().add_keyframe(*a)
     frames = _frames(room)[:24]
     out = {}
     for alongside in (True, False):
-        pipe = DepthPipeline(model, "incremental", landmarks=LandmarkBuilder(), landmarks_alongside=alongside)
+        lm = Recording()
+        lm.threads = []
+        pipe = DepthPipeline(model, "incremental", landmarks=lm, landmarks_alongside=alongside)
         kfs = [k for k in map(pipe.process, frames) if k is not None]
         out[alongside] = (kfs, pipe.landmarks.landmarks, pipe.stats.summary())
+        main = threading.main_thread().name
+        assert lm.threads and all((t != main) == alongside for t in lm.threads), lm.threads
     (a, la, sa), (b, lb, sb) = out[True], out[False]
     assert len(a) == len(b) >= 3 and all(np.array_equal(x.depth_hw, y.depth_hw) for x, y in zip(a, b))
     assert len(la.points_n3) > 0 and np.array_equal(la.points_n3, lb.points_n3)
