@@ -201,12 +201,53 @@ def _model_options(p, precision: bool = True) -> None:
     p.add_argument("--threads", type=int, default=2, help="onnxruntime CPU threads")
 
 
+def _data_options(p) -> None:
+    """--dataset, or --rooms [SEEDS] with --rooms-dir and --room-frames: one dataset, or unseen
+    synthetic rooms rendered by seed (`edge_app.rooms_eval`)."""
+    from .rooms_eval import DEFAULT_ROOMS, ROOM_FRAMES
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--dataset", help="a dataset folder with ground-truth depth")
+    default = ",".join(map(str, DEFAULT_ROOMS))
+    g.add_argument("--rooms", nargs="?", const=default, default=None, metavar="SEEDS",
+                   help=f"instead: unseen synthetic rooms, comma-separated seeds (default {default}), rendered "
+                        "like validation rooms at the model's input size; one row per room and the mean")
+    p.add_argument("--rooms-dir", default=None,
+                   help="keep the rendered rooms here and reuse them (default: a temporary folder)")
+    p.add_argument("--room-frames", type=int, default=ROOM_FRAMES, help="frames per room")
+
+
+def _with_rooms(args, run):
+    """Call run(seeds, root) with the parsed --rooms seeds and the rooms folder (a temporary one
+    unless --rooms-dir)."""
+    import tempfile
+    from .rooms_eval import parse_seeds
+    seeds = parse_seeds(args.rooms)
+    if args.rooms_dir:
+        return run(seeds, Path(args.rooms_dir))
+    with tempfile.TemporaryDirectory(prefix="rooms-") as tmp:
+        return run(seeds, Path(tmp))
+
+
+def _log(args):
+    return (lambda *a: None) if args.quiet else print
+
+
 def cmd_eval_model(args) -> int:
     from .datasets import open_sequence
     from .depth_model import DepthModel
     from .model_eval import evaluate_modes, format_modes_table
-    seq = open_sequence(args.dataset)
     model = DepthModel(args.model, args.precision, threads=args.threads)
+    if args.rooms is not None:
+        if args.record or args.consistency:
+            raise ValueError("--record and --consistency take one --dataset, not --rooms")
+        from .rooms_eval import evaluate_rooms, format_rooms_modes_table
+        res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
+            model, seeds, root, args.modes.split(","), args.room_frames,
+            progress=None if args.quiet else _progress, log=_log(args)))
+        print(format_rooms_modes_table(res))
+        _write_json(args.json, res)
+        return 0
+    seq = open_sequence(args.dataset)
     results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else _progress,
                              frames=args.frames, out_dir=args.keep)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"))
@@ -239,6 +280,14 @@ def cmd_eval_hints(args) -> int:
     from .hint_probe import format_probe_table, probe_hints
     model = DepthModel(args.model, args.precision, threads=args.threads)
     confs = [float(c) for c in args.confidences.split(",")]
+    if args.rooms is not None:
+        from .rooms_eval import format_rooms_probe_table, probe_rooms
+        res = _with_rooms(args, lambda seeds, root: probe_rooms(
+            model, seeds, root, args.wrong_scale, confs, args.room_frames,
+            progress=None if args.quiet else _progress, log=_log(args)))
+        print(format_rooms_probe_table(res))
+        _write_json(args.json, res)
+        return 0
     res = probe_hints(open_sequence(args.dataset), model, args.wrong_scale, confs, frames=args.frames,
                       progress=None if args.quiet else _progress)
     print(format_probe_table(res))
@@ -475,8 +524,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None)
 
     p = add(ev, "model", cmd_eval_model, "run the depth model through the pipeline on a dataset with "
-            "ground truth and score every predicted keyframe, per mode")
-    p.add_argument("--dataset", required=True)
+            "ground truth (or on unseen synthetic rooms) and score every predicted keyframe, per mode")
+    _data_options(p)
     _model_options(p)
     p.add_argument("--modes", default="no-hint,incremental,revisit,offline",
                    help="comma-separated, from no-hint, incremental, revisit (after incremental), offline")
@@ -492,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add(ev, "hints", cmd_eval_hints, "how the depth model responds to hints of known quality: ground "
             "truth, and ground truth too far and too near, each at a low and a high confidence, against no hint")
-    p.add_argument("--dataset", required=True)
+    _data_options(p)
     _model_options(p)
     p.add_argument("--wrong-scale", type=float, default=1.25, help="the wrong hints are the ground truth times and divided by this")
     p.add_argument("--confidences", default="0.05,0.5", help="comma-separated hint confidences in (0, 1]")

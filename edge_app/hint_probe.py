@@ -91,6 +91,18 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
             "confidences": list(confidences), "model": model.model_id}
 
 
+def hint_effect(res: dict) -> dict:
+    """What issue 4 asks of the Hint MLP, read from a `probe_hints` result: {"correct_lowers":
+    {confidence: a correct hint gives a lower Abs Rel than no hint}, "wrong_less_at_low": a wrong
+    hint gives a lower Abs Rel at the lowest confidence than at the highest (None with one
+    confidence)}."""
+    base = res["cases"]["no hint"]["abs_rel"]
+    confs = res["confidences"]
+    lo, hi = min(confs), max(confs)
+    return {"correct_lowers": {c: bool(res["cases"][f"correct @ {c:g}"]["abs_rel"] < base) for c in confs},
+            "wrong_less_at_low": bool(res["wrong"][lo] < res["wrong"][hi]) if lo != hi else None}
+
+
 def format_probe_table(res: dict) -> str:
     """One row per case: Abs Rel, its change against no hint, δ<1.25, median scale."""
     base = res["cases"]["no hint"]["abs_rel"]
@@ -102,4 +114,10 @@ def format_probe_table(res: dict) -> str:
                      f"{m['a25']:7.2f} {m['scale_pred_over_gt']:6.3f}")
     for c, v in res["wrong"].items():
         lines.append(f"{'wrong @ ' + format(c, 'g'):16s} {v:8.4f} {100 * (v / base - 1):+7.1f}%   (mean of far and near)")
+    e = hint_effect(res)
+    lines.append("issue 4's hint effect: a correct hint lowers the error "
+                 + ", ".join(f"at {c:g}: {'yes' if ok else 'no'}" for c, ok in e["correct_lowers"].items())
+                 + ("" if e["wrong_less_at_low"] is None else
+                    f"; a wrong hint hurts less at {min(res['confidences']):g} than at "
+                    f"{max(res['confidences']):g}: {'yes' if e['wrong_less_at_low'] else 'no'}"))
     return "\n".join(lines)

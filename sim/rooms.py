@@ -1,0 +1,72 @@
+"""Procedural rooms rendered by seed, as the training and validation sets and the unseen-room
+evaluations use them (issue 4).
+
+One room per seed with `sim.scene.generate_scene`; each seed also draws its camera speed, so a set
+covers slow and fast motion (room size, layout, textures, lighting and clutter vary with the seed
+inside the generator). Rendering resumes: complete rooms are kept.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def scene_dir(root, seed: int) -> Path:
+    return Path(root) / f"scene_{seed:05d}"
+
+
+def scene_settings(seed: int) -> dict:
+    """Per-seed render settings: camera speed 0.6-1.8x the generator's handheld speed."""
+    rng = np.random.default_rng([seed, 77])
+    return {"speed": float(np.round(rng.uniform(0.6, 1.8), 3))}
+
+
+def _render_one(job) -> dict:
+    from sim.scene import generate_scene
+
+    out, seed, frames, size_wh, fps, look_around = job
+    if out.exists():
+        shutil.rmtree(out)                        # an interrupted render: start it again
+    return generate_scene(out, seed=seed, frames=frames, size_wh=size_wh, fps=fps, progress=False,
+                          look_around=look_around, **scene_settings(seed))
+
+
+def render_scenes(root, seeds, frames: int, size_wh=(256, 192), fps: float = 10.0, workers: int = 1,
+                  log=print, look_around: float = 0.0) -> list[Path]:
+    """Render every seed not yet complete under `root` (in `workers` processes); returns the
+    scene folders in seed order. A scene is complete once its `scene.json` exists (the
+    generator writes it last). A complete scene rendered with another `look_around` raises
+    ValueError (naming it) rather than mixing two kinds of path in one set."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    seeds = list(seeds)
+    for s in seeds:
+        info = scene_dir(root, s) / "scene.json"
+        if info.is_file():
+            have = float(json.loads(info.read_text()).get("look_around", 0.0))
+            if have != look_around:
+                raise ValueError(f"{info.parent}: rendered with look_around={have:g}, asked for "
+                                 f"{look_around:g}; use another --root")
+    todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps, look_around) for s in seeds
+            if not (scene_dir(root, s) / "scene.json").is_file()]
+    t0 = time.perf_counter()
+    if workers > 1:
+        from multiprocessing import get_context
+        pool = get_context("spawn").Pool(workers)
+        results = pool.imap_unordered(_render_one, todo)
+    else:
+        pool, results = None, map(_render_one, todo)
+    try:
+        for i, st in enumerate(results):
+            rate = (i + 1) / (time.perf_counter() - t0)
+            log(f"scene {st['seed']}: {st['frames']} frames in {st['seconds']:.1f} s, room {st['room_size_m']} m, "
+                f"[{i + 1}/{len(todo)}, {rate * 60:.1f} scenes/min, ETA {(len(todo) - i - 1) / rate / 60:.1f} min]")
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    return [scene_dir(root, s) for s in seeds]

@@ -1,0 +1,87 @@
+"""Scores over unseen synthetic rooms rendered by seed (`edge_app.rooms_eval`, `edge-app eval hints
+/ eval model --rooms`, issue 4): each room's row is the single-dataset result on its folder, the
+summary is computed from the rows, training rooms are refused, rendered rooms are reused."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from edge_app.datasets import open_sequence
+from edge_app.depth_model import DepthModel
+from edge_app.hint_probe import hint_effect, probe_hints
+from edge_app.rooms_eval import parse_seeds
+
+
+def _cli(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "edge_app.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_seeds_are_checked():
+    assert parse_seeds("27182, 31415") == [27182, 31415]
+    for bad, what in (("27182,x", "integers"), ("", "no room seeds"), ("5,5", "repeat"), ("-3", ">= 0")):
+        with pytest.raises(ValueError, match=what):
+            parse_seeds(bad)
+
+
+def test_training_rooms_are_refused(tmp_path):
+    """Seed 1000 is in the shipped manifest's training seeds: the command says so and renders nothing."""
+    r = _cli("eval", "hints", "--rooms", "27182,1000", "--rooms-dir", str(tmp_path / "rooms"), "--quiet")
+    assert r.returncode != 0 and "[1000] are training rooms" in r.stderr
+    assert not (tmp_path / "rooms").exists()
+    r = _cli("eval", "model", "--rooms", "27182", "--record", "x", "--quiet")
+    assert r.returncode != 0 and "--record and --consistency take one --dataset" in r.stderr
+
+
+def _result(no_hint, correct, wrong):
+    """A `probe_hints`-shaped result with the given Abs Rel per case (confidences 0.05, 0.5)."""
+    cases = {"no hint": {"abs_rel": no_hint}}
+    cases.update({f"correct @ {c:g}": {"abs_rel": v} for c, v in zip((0.05, 0.5), correct)})
+    return {"cases": cases, "wrong": dict(zip((0.05, 0.5), wrong)), "confidences": [0.05, 0.5]}
+
+
+def test_hint_effect_reads_the_two_criteria():
+    good = hint_effect(_result(0.10, (0.09, 0.07), (0.105, 0.12)))
+    assert good == {"correct_lowers": {0.05: True, 0.5: True}, "wrong_less_at_low": True}
+    # the shipped model on most rendered rooms: a correct hint at 0.5 hurts
+    bad = hint_effect(_result(0.10, (0.101, 0.11), (0.102, 0.09)))
+    assert bad == {"correct_lowers": {0.05: False, 0.5: False}, "wrong_less_at_low": False}
+
+
+def test_hint_probe_over_rooms(tmp_path):
+    rooms = tmp_path / "rooms"
+    out = tmp_path / "probe.json"
+    r = _cli("eval", "hints", "--rooms", "27182,31415", "--room-frames", "16", "--rooms-dir", str(rooms),
+             "--json", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "2 unseen rooms" in r.stdout and "rooms that show it" in r.stdout
+    res = json.loads(out.read_text())
+    assert [x["seed"] for x in res["rooms"]] == [27182, 31415]
+    # a room's row is `probe_hints` on its folder
+    one = probe_hints(open_sequence(rooms / "scene_27182"), DepthModel(precision="int8"), 1.25, (0.05, 0.5))
+    row = res["rooms"][0]
+    assert row["keyframes"] == one["keyframes"] >= 3
+    for case, m in one["cases"].items():
+        assert row["cases"][case]["abs_rel"] == pytest.approx(m["abs_rel"], abs=1e-6)
+    # the summary counts the rooms' own criteria
+    eff = [hint_effect({**x, "wrong": {float(k): v for k, v in x["wrong"].items()}}) for x in res["rooms"]]
+    assert res["passed"]["wrong_less_at_low"] == sum(e["wrong_less_at_low"] for e in eff)
+    assert res["passed"]["correct_lowers"]["0.5"] == sum(e["correct_lowers"][0.5] for e in eff)
+    # the rendered rooms are reused by the next call
+    stamp = (rooms / "scene_27182" / "scene.json").stat().st_mtime_ns
+    r = _cli("eval", "model", "--rooms", "27182,31415", "--room-frames", "16", "--rooms-dir", str(rooms),
+             "--modes", "no-hint,incremental", "--json", str(tmp_path / "modes.json"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert (rooms / "scene_27182" / "scene.json").stat().st_mtime_ns == stamp
+    modes = json.loads((tmp_path / "modes.json").read_text())
+    rel = np.array([[m["mean"]["abs_rel"] for m in x["results"]] for x in modes["rooms"]])
+    assert rel.shape == (2, 2)
+    # the same keyframes and no-hint figure as the probe, through the pipeline
+    assert rel[0, 0] == pytest.approx(one["cases"]["no hint"]["abs_rel"], abs=1e-4)
+    s = modes["summary"]
+    assert s["no-hint"]["abs_rel"] == pytest.approx(rel[:, 0].mean())
+    assert s["incremental"]["change_pct"] == pytest.approx(np.mean(100 * (rel[:, 1] / rel[:, 0] - 1)))
+    assert s["incremental"]["better"] == int(np.sum(rel[:, 1] < rel[:, 0]))
+    assert "helped" in r.stdout and "incremental" in r.stdout
