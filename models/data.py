@@ -121,6 +121,15 @@ def _jitter(rng: np.random.Generator, camera: bool = False):
 
 FLIP_44 = np.diag([-1.0, 1.0, 1.0, 1.0])
 
+
+def perturb_pose(rng: np.random.Generator, world_T_cam: np.ndarray, rot_deg: float, trans_m: float) -> np.ndarray:
+    """`world_T_cam` moved in its camera frame by a rotation (axis-angle with per-axis standard
+    deviation `rot_deg` degrees) and a translation (per-axis standard deviation `trans_m`)."""
+    d = np.eye(4)
+    d[:3, :3] = cv2.Rodrigues(rng.normal(0.0, np.radians(rot_deg), 3))[0]
+    d[:3, 3] = rng.normal(0.0, trans_m, 3)
+    return world_T_cam @ d
+
 # truth hints (`TrainSet.truth_hint_p`): relative error (log std) of a hint pixel at confidence 0
 # and at TRUTH_FULL_CONF or more, linear between
 TRUTH_SIGMA_LOW_CONF, TRUTH_SIGMA_FULL_CONF, TRUTH_FULL_CONF = 0.3, 0.02, 0.5
@@ -152,6 +161,13 @@ class TrainSet(torch.utils.data.Dataset):
     the only run with it, restarted from the shipped model, got worse, see the README).
     truth_hint_p: the share of hinted samples whose hint depth is replaced by `truth_hint`
     (off by default; the paper trains on the network's own hints only).
+    pose_noise: (rotation degrees, translation metres) or None; with `augment`, each source pose
+    the network is given is moved by a random rotation and translation, per axis normal with
+    those standard deviations times one uniform factor in [0, 1) per sample (so samples range
+    from exact poses to poor ones), while the losses keep the true poses ("world_T_src_in" is
+    the network's input). Why: at run time poses come from VIO, and even the 7-Scenes ground truth
+    disagrees with its images by 1-5 degrees between groups of frames (`edge-app eval consistency
+    --pairs`); where the poses mislead the matching, a hint is what is left to go by. Off by default.
     scale_range: (lo, hi) or None; with `augment`, each sample's world is scaled by s,
     log-uniform in [lo, hi]: depths, hint depths and camera positions times s, images unchanged.
     That is the same scene built s times larger, seen through the same images, so it is exactly
@@ -164,10 +180,14 @@ class TrainSet(torch.utils.data.Dataset):
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
                  hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None,
                  camera_augment: bool = False, truth_hint_p: float = 0.0,
-                 scale_range: Optional[tuple[float, float]] = None):
+                 scale_range: Optional[tuple[float, float]] = None,
+                 pose_noise: Optional[tuple[float, float]] = None):
         if scale_range is not None and not (0 < scale_range[0] <= scale_range[1]):
             raise ValueError(f"scale_range: want 0 < lo <= hi, got {scale_range}")
+        if pose_noise is not None and (len(pose_noise) != 2 or not all(np.isfinite(v) and v >= 0 for v in pose_noise)):
+            raise ValueError(f"pose_noise: want (rotation degrees, translation metres) >= 0, got {pose_noise}")
         self.scale_range = scale_range
+        self.pose_noise = pose_noise
         self.seqs = seqs
         self.S = n_sources
         self.augment = augment
@@ -219,7 +239,12 @@ class TrainSet(torch.utils.data.Dataset):
                 poses[:, :3, 3] *= scale
         Kh = scale_K(K, (rgb[0].shape[1], rgb[0].shape[0]), (depth.shape[2], depth.shape[1]))
         f32 = np.float32
-        return {"cur_rgb": torch.from_numpy(normalise_rgb(rgb[0])),
+        extra = {}
+        if self.augment and self.pose_noise is not None:
+            u = rng.uniform()
+            extra["world_T_src_in"] = torch.from_numpy(np.stack(
+                [perturb_pose(rng, T, u * self.pose_noise[0], u * self.pose_noise[1]) for T in poses[1:]]).astype(f32))
+        return {**extra, "cur_rgb": torch.from_numpy(normalise_rgb(rgb[0])),
                 "src_rgb": torch.from_numpy(np.stack([normalise_rgb(x) for x in rgb[1:]])),
                 "K": torch.from_numpy(K.astype(f32)), "K_out": torch.from_numpy(Kh.astype(f32)),
                 "world_T_cur": torch.from_numpy(poses[0].astype(f32)),

@@ -53,7 +53,9 @@ def _batch_to(b: dict, dev) -> dict:
 
 
 def forward(net: DoubleTake, b: dict):
-    return net(b["cur_rgb"], b["src_rgb"], b["K"], b["world_T_cur"], b["world_T_src"],
+    """The network on a batch; the source poses it is given are the perturbed ones where
+    `TrainSet(pose_noise=)` made them (the losses keep the true ones)."""
+    return net(b["cur_rgb"], b["src_rgb"], b["K"], b["world_T_cur"], b.get("world_T_src_in", b["world_T_src"]),
                b["hint_depth"], b["hint_conf"])
 
 
@@ -158,6 +160,10 @@ def main(argv=None) -> int:
     ap.add_argument("--scale-augment", default=None, metavar="LO,HI",
                     help="scale each training sample's world by a log-uniform factor in [LO, HI] (depths, "
                          "hints and camera positions; images unchanged), e.g. 0.6,1.2; off by default")
+    ap.add_argument("--pose-noise", default=None, metavar="DEG,M",
+                    help="perturb the source poses the network is given by these per-axis standard deviations "
+                         "(rotation degrees, translation metres), e.g. 1.5,0.02; the losses keep the true poses; "
+                         "off by default (models.data.TrainSet)")
     ap.add_argument("--freeze-norms", action="store_true",
                     help="keep every BatchNorm in eval mode (its running statistics, not the batch's; "
                          "statistics not updated; scale and shift still train), for fine-tuning")
@@ -202,6 +208,14 @@ def main(argv=None) -> int:
             scale_range = ()
         if len(scale_range) != 2 or not (0 < scale_range[0] <= scale_range[1] < math.inf):
             raise SystemExit(f"--scale-augment: want 'LO,HI' with 0 < LO <= HI, got {a.scale_augment!r}")
+    pose_noise = None
+    if a.pose_noise is not None:
+        try:
+            pose_noise = tuple(float(x) for x in a.pose_noise.split(","))
+        except ValueError:
+            pose_noise = ()
+        if len(pose_noise) != 2 or not all(math.isfinite(v) and v >= 0 for v in pose_noise):
+            raise SystemExit(f"--pose-noise: want 'DEG,M' (two numbers >= 0), got {a.pose_noise!r}")
     if not 0.0 <= a.truth_hints <= 1.0:
         raise SystemExit(f"--truth-hints: a share in [0, 1], got {a.truth_hints}")
 
@@ -285,7 +299,7 @@ def main(argv=None) -> int:
         log(f"extra: {p} ({len(train_seqs[-1])} frames)")
     val_seqs = load_split(a.data, "val", cfg.image_wh, log)
     train = TrainSet(train_seqs, cfg.sources, augment=True, seed=a.seed, camera_augment=a.camera_augment,
-                     truth_hint_p=a.truth_hints, scale_range=scale_range)
+                     truth_hint_p=a.truth_hints, scale_range=scale_range, pose_noise=pose_noise)
     val_all = TrainSet(val_seqs, cfg.sources, augment=False)
     pick = np.linspace(0, len(val_all) - 1, min(a.val_samples, len(val_all))).astype(int)
     val = TrainSet(val_seqs, cfg.sources, augment=False, samples=[val_all.items[i] for i in pick])

@@ -98,6 +98,39 @@ def test_scale_augment_scales_the_whole_world_and_keeps_it_consistent(synth_root
             main(["--data", str(synth_root), "--out", str(tmp_path / "run"), "--scale-augment", bad])
 
 
+def test_pose_noise_moves_only_the_source_poses_the_network_sees(synth_root, tmp_path):
+    """--pose-noise: the network gets perturbed source poses ("world_T_src_in", rigid, off by
+    about the asked rotation and translation); everything else, the true poses the losses use
+    included, is the sample without it; no noise without augmentation (validation, hints)."""
+    seq = load_sequence(synth_root / "scene_01000")
+    plain = TrainSet([seq], 4, augment=True, seed=5)
+    noisy = TrainSet([seq], 4, augment=True, seed=5, pose_noise=(2.0, 0.03))
+    angles, shifts = [], []
+    for k in range(len(plain)):
+        a, b = plain[k], noisy[k]
+        assert "world_T_src_in" not in a
+        for key in ("cur_rgb", "src_rgb", "world_T_cur", "world_T_src", "gt", "src_gt", "hint_depth"):
+            assert torch.equal(a[key], b[key]), key
+        for T_in, T in zip(b["world_T_src_in"].numpy().astype(np.float64), b["world_T_src"].numpy().astype(np.float64)):
+            d = np.linalg.inv(T) @ T_in
+            assert np.allclose(d[:3, :3] @ d[:3, :3].T, np.eye(3), atol=1e-5)
+            angles.append(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+            shifts.append(np.linalg.norm(d[:3, 3]))
+    # the size of a 3-D normal with per-axis sigma u * s, u uniform in [0, 1) per sample
+    rng = np.random.default_rng(0)
+    ref = np.median(np.linalg.norm(rng.normal(size=(100000, 3)), axis=1) * rng.uniform(size=100000))
+    assert 0.6 * ref * 2.0 < np.median(angles) < 1.4 * ref * 2.0
+    assert 0.6 * ref * 0.03 < np.median(shifts) < 1.4 * ref * 0.03
+    assert max(angles) / min(angles) > 5          # from near-exact to poor poses
+    assert "world_T_src_in" not in TrainSet([seq], 4, augment=False, pose_noise=(2.0, 0.03))[0]
+    with pytest.raises(ValueError, match="pose_noise"):
+        TrainSet([seq], 4, pose_noise=(-1.0, 0.0))
+    from models.train import main
+    for bad in ("1", "a,b", "-1,0.01"):
+        with pytest.raises(SystemExit, match="--pose-noise"):
+            main(["--data", str(synth_root), "--out", str(tmp_path / "run"), f"--pose-noise={bad}"])
+
+
 def test_hint_mix_and_missing_hints(synth_root):
     seq = load_sequence(synth_root / "scene_01001")
     ds = TrainSet([seq], 4, augment=False, hint_mix=(0.0, 0.5, 0.5))
