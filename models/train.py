@@ -132,6 +132,19 @@ def save_ckpt(path: Path, state: dict) -> None:
     os.replace(tmp, path)
 
 
+def _pair(text, flag: str, want: str, ok) -> tuple[float, float] | None:
+    """'A,B' -> (A, B) where ok(A, B); None for None; SystemExit naming `flag` otherwise."""
+    if text is None:
+        return None
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 2 or not ok(*v):
+        raise SystemExit(f"{flag}: want {want}, got {text!r}")
+    return v
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="edge", choices=sorted(CONFIGS))
@@ -200,22 +213,10 @@ def main(argv=None) -> int:
     bad = sorted(set(real_val_modes) - {"no-hint", "incremental", "revisit", "offline"})
     if bad or not real_val_modes:
         raise SystemExit(f"--real-val-modes: unknown mode(s) {bad or a.real_val_modes!r}")
-    scale_range = None
-    if a.scale_augment is not None:
-        try:
-            scale_range = tuple(float(x) for x in a.scale_augment.split(","))
-        except ValueError:
-            scale_range = ()
-        if len(scale_range) != 2 or not (0 < scale_range[0] <= scale_range[1] < math.inf):
-            raise SystemExit(f"--scale-augment: want 'LO,HI' with 0 < LO <= HI, got {a.scale_augment!r}")
-    pose_noise = None
-    if a.pose_noise is not None:
-        try:
-            pose_noise = tuple(float(x) for x in a.pose_noise.split(","))
-        except ValueError:
-            pose_noise = ()
-        if len(pose_noise) != 2 or not all(math.isfinite(v) and v >= 0 for v in pose_noise):
-            raise SystemExit(f"--pose-noise: want 'DEG,M' (two numbers >= 0), got {a.pose_noise!r}")
+    scale_range = _pair(a.scale_augment, "--scale-augment", "'LO,HI' with 0 < LO <= HI",
+                        lambda lo, hi: 0 < lo <= hi < math.inf)
+    pose_noise = _pair(a.pose_noise, "--pose-noise", "'DEG,M' (two numbers >= 0)",
+                       lambda r, t: math.isfinite(r) and math.isfinite(t) and r >= 0 and t >= 0)
     if not 0.0 <= a.truth_hints <= 1.0:
         raise SystemExit(f"--truth-hints: a share in [0, 1], got {a.truth_hints}")
 
