@@ -130,6 +130,7 @@ def perturb_pose(rng: np.random.Generator, world_T_cam: np.ndarray, rot_deg: flo
     d[:3, 3] = rng.normal(0.0, trans_m, 3)
     return world_T_cam @ d
 
+
 # truth hints (`TrainSet.truth_hint_p`): relative error (log std) of a hint pixel at confidence 0
 # and at TRUTH_FULL_CONF or more, linear between
 TRUTH_SIGMA_LOW_CONF, TRUTH_SIGMA_FULL_CONF, TRUTH_FULL_CONF = 0.3, 0.02, 0.5
@@ -165,9 +166,10 @@ class TrainSet(torch.utils.data.Dataset):
     the network is given is moved by a random rotation and translation, per axis normal with
     those standard deviations times one uniform factor in [0, 1) per sample (so samples range
     from exact poses to poor ones), while the losses keep the true poses ("world_T_src_in" is
-    the network's input). Why: at run time poses come from VIO, and even the 7-Scenes ground truth
-    disagrees with its images by 1-5 degrees between groups of frames (`edge-app eval consistency
-    --pairs`); where the poses mislead the matching, a hint is what is left to go by. Off by default.
+    the network's input). Why: at run time poses come from VIO, and even the 7-Scenes ground
+    truth disagrees with its images on 4 of the 15 dev keyframes (`edge-app eval consistency`;
+    a PnP against earlier landmarks moved two of them by 1.1 deg / 5 cm and 1.7 deg / 12 cm);
+    where the poses mislead the matching, a hint is what is left to go by. Off by default.
     scale_range: (lo, hi) or None; with `augment`, each sample's world is scaled by s,
     log-uniform in [lo, hi]: depths, hint depths and camera positions times s, images unchanged.
     That is the same scene built s times larger, seen through the same images, so it is exactly

@@ -174,9 +174,9 @@ def main(argv=None) -> int:
                     help="scale each training sample's world by a log-uniform factor in [LO, HI] (depths, "
                          "hints and camera positions; images unchanged), e.g. 0.6,1.2; off by default")
     ap.add_argument("--pose-noise", default=None, metavar="DEG,M",
-                    help="perturb the source poses the network is given by these per-axis standard deviations "
-                         "(rotation degrees, translation metres), e.g. 1.5,0.02; the losses keep the true poses; "
-                         "off by default (models.data.TrainSet)")
+                    help="perturb the source poses the network is given: per-axis normal, with at most these "
+                         "standard deviations (rotation degrees, translation metres; times a uniform factor per "
+                         "sample), e.g. 2,0.03; the losses keep the true poses; off by default (models.data.TrainSet)")
     ap.add_argument("--freeze-norms", action="store_true",
                     help="keep every BatchNorm in eval mode (its running statistics, not the batch's; "
                          "statistics not updated; scale and shift still train), for fine-tuning")
