@@ -85,3 +85,6 @@ def test_hint_probe_over_rooms(tmp_path):
     assert s["incremental"]["change_pct"] == pytest.approx(np.mean(100 * (rel[:, 1] / rel[:, 0] - 1)))
     assert s["incremental"]["better"] == int(np.sum(rel[:, 1] < rel[:, 0]))
     assert "helped" in r.stdout and "incremental" in r.stdout
+    # a kept room made with another frame count is refused, not scored as if it were the asked one
+    r = _cli("eval", "hints", "--rooms", "27182", "--room-frames", "20", "--rooms-dir", str(rooms), "--quiet")
+    assert r.returncode != 0 and "scene_27182 was rendered with" in r.stderr and "'frames': 16" in r.stderr
