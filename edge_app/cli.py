@@ -238,8 +238,9 @@ def cmd_eval_model(args) -> int:
     from .model_eval import evaluate_modes, format_modes_table
     model = DepthModel(args.model, args.precision, threads=args.threads)
     if args.rooms is not None:
-        if args.record or args.consistency:
-            raise ValueError("--record and --consistency take one --dataset, not --rooms")
+        if args.record or args.consistency or args.keep or args.frames:
+            raise ValueError("--record, --consistency, --keep and --frames take one --dataset, not --rooms "
+                             "(--room-frames sets the rooms' length)")
         from .rooms_eval import evaluate_rooms, format_rooms_modes_table
         res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
             model, seeds, root, args.modes.split(","), args.room_frames,
@@ -281,6 +282,8 @@ def cmd_eval_hints(args) -> int:
     model = DepthModel(args.model, args.precision, threads=args.threads)
     confs = [float(c) for c in args.confidences.split(",")]
     if args.rooms is not None:
+        if args.frames:
+            raise ValueError("--frames takes one --dataset, not --rooms (--room-frames sets the rooms' length)")
         from .rooms_eval import format_rooms_probe_table, probe_rooms
         res = _with_rooms(args, lambda seeds, root: probe_rooms(
             model, seeds, root, args.wrong_scale, confs, args.room_frames,

@@ -32,7 +32,9 @@ def test_training_rooms_are_refused(tmp_path):
     assert r.returncode != 0 and "[1000] are training rooms" in r.stderr
     assert not (tmp_path / "rooms").exists()
     r = _cli("eval", "model", "--rooms", "27182", "--record", "x", "--quiet")
-    assert r.returncode != 0 and "--record and --consistency take one --dataset" in r.stderr
+    assert r.returncode != 0 and "take one --dataset, not --rooms" in r.stderr
+    r = _cli("eval", "hints", "--rooms", "27182", "--frames", "10", "--quiet")
+    assert r.returncode != 0 and "--room-frames sets the rooms' length" in r.stderr
 
 
 def _result(no_hint, correct, wrong):
