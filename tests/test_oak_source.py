@@ -939,16 +939,23 @@ def test_record_from_oak_source_logic(tmp_path):
             assert np.allclose(g.world_T_cam, color_truth(g.timestamp_s - 1000.0), atol=1e-3)
 
 
-def test_cli_devices_answers_plainly_within_3_s_without_a_device():
+def test_cli_devices_answers_plainly_within_its_timeout_without_a_device():
+    """`edge-app devices --timeout 2` answers after its 2 s search, not after depthai's ~11 s
+    blocking default. The process start (Python, depthai import) is measured in the same run
+    and allowed for: on a loaded machine it alone took over a second (CI, 2026-12-17)."""
     import subprocess
     import sys
     import time
     if list_devices(1.0):
         pytest.skip("an OAK is attached here: the no-device path cannot be shown")
+    env = {**os.environ, "DEPTHAI_TELEMETRY": "0"}
+    t0 = time.monotonic()
+    subprocess.run([sys.executable, "-c", "import edge_app.cli, depthai"], check=True, timeout=60, env=env)
+    start = time.monotonic() - t0
     t0 = time.monotonic()
     r = subprocess.run([sys.executable, "-m", "edge_app.cli", "devices", "--timeout", "2"], capture_output=True,
-                       text=True, timeout=30, env={**os.environ, "DEPTHAI_TELEMETRY": "0"})
+                       text=True, timeout=30, env=env)
     elapsed = time.monotonic() - t0
     assert r.returncode == 0, r.stderr[-1000:]
     assert "no OAK device found" in r.stdout
-    assert elapsed < 3.0, f"edge-app devices took {elapsed:.2f} s"
+    assert elapsed < start + 2.0 + 1.0, f"edge-app devices took {elapsed:.2f} s (process start alone {start:.2f} s)"
