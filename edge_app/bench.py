@@ -133,10 +133,12 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     """Incremental mode over the whole sequence `repeats` times per model variant (edge int8,
     edge fp32, and a paper-size model folder when given), frames decoded once beforehand;
     with the landmark stage as `run` has it, beside the hint render and prediction, and edge
-    int8 once more with the landmarks after them (`landmarks=False`: without landmarks).
-    Reports per variant the median over repeats of each stage's median and of the per-keyframe
-    wall time, and the ratios int8/fp32, landmarks beside/after and edge/paper measured in the
-    same run; the runs of the variants alternate, so a machine's slow minute is shared."""
+    int8 once more with the landmarks after them (`landmarks=False`: without landmarks), and
+    edge int8 with onnxruntime's spinning worker threads (its default, which `DepthModel` turns
+    off). Reports per variant the median over repeats of each stage's median and of the
+    per-keyframe wall time, and the ratios int8/fp32, landmarks beside/after, without/with
+    spinning and edge/paper measured in the same run; the runs of the variants alternate, so a
+    machine's slow minute is shared."""
     from tqdm import tqdm
     from .depth_model import DepthModel
     from .pipeline import DepthPipeline
@@ -146,18 +148,20 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
         t0 = time.perf_counter()
         frames.append(seq.read(i))
         t_dec.append(time.perf_counter() - t0)
-    variants = [("edge-int8", model_dir, "int8", True), ("edge-fp32", model_dir, "fp32", True)]
+    # name, folder, precision, landmarks beside the prediction, onnxruntime threads spinning
+    variants = [("edge-int8", model_dir, "int8", True, False), ("edge-fp32", model_dir, "fp32", True, False),
+                ("edge-int8-spinning", model_dir, "int8", True, True)]
     if landmarks:
-        variants.append(("edge-int8-lm-after", model_dir, "int8", False))
+        variants.append(("edge-int8-lm-after", model_dir, "int8", False, False))
     if paper_dir is not None:
-        variants.append(("paper-fp32", paper_dir, "fp32", True))
+        variants.append(("paper-fp32", paper_dir, "fp32", True, False))
     out = {"machine": machine_info(), "dataset": str(seq.path), "frames": len(frames), "repeats": repeats,
            "threads": threads,
            "decode_per_frame": _stats_ms(t_dec), "variants": {}}
-    models = {name: DepthModel(d, prec, threads=threads) for name, d, prec, _ in variants}
+    models = {name: DepthModel(d, prec, threads=threads, spinning=spin) for name, d, prec, _, spin in variants}
     runs: dict = {name: [] for name, *_ in variants}
     for r in range(repeats):
-        for name, _, _, alongside in variants:
+        for name, _, _, alongside, _ in variants:
             if name == "paper-fp32" and r:
                 continue                                    # one run: it is 15x slower
             pipe = DepthPipeline(models[name], "incremental", landmarks=LandmarkBuilder() if landmarks else None,
@@ -175,6 +179,7 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
                           for k in stages}}
     v = out["variants"]
     out["int8_over_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-fp32"]["per_keyframe_ms"], 3)
+    out["int8_over_int8_spinning"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-spinning"]["per_keyframe_ms"], 3)
     if "edge-int8-lm-after" in v:
         out["landmarks_beside_over_after"] = round(v["edge-int8"]["per_keyframe_ms"]
                                                    / v["edge-int8-lm-after"]["per_keyframe_ms"], 3)
@@ -197,6 +202,7 @@ def format_bench_pipeline(r: dict) -> str:
     lines.append(f"decode per frame (not per keyframe): {r['decode_per_frame']['median_ms']:.1f} ms median")
     if "landmarks_beside_over_after" in r:
         lines.append(f"landmarks beside / after the prediction (edge int8): {r['landmarks_beside_over_after']:.2f}")
+    lines.append(f"onnxruntime threads not spinning / spinning (edge int8): {r['int8_over_int8_spinning']:.2f}")
     lines.append(f"int8 / fp32 per keyframe: {r['int8_over_fp32']:.2f}" +
                  (f"; edge int8 / paper-size fp32: {r['edge_int8_over_paper_fp32']:.3f}"
                   if "edge_int8_over_paper_fp32" in r else ""))

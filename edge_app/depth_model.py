@@ -92,7 +92,13 @@ class Prepared:
 class DepthModel:
     """Encoder + predict sessions of one precision of a model folder."""
 
-    def __init__(self, model_dir=DEFAULT_MODEL_DIR, precision: str = "int8", threads: int = 2):
+    def __init__(self, model_dir=DEFAULT_MODEL_DIR, precision: str = "int8", threads: int = 2,
+                 spinning: bool = False):
+        """`spinning`: let onnxruntime's idle worker threads spin-wait for the next run (its
+        default). Off here: each session has its own pool, and on 2 cores the spinning threads
+        of one session took the cores from the other session, from Open3D's hint render and
+        fusion and from the landmark thread; the pipeline ran at 0.6-0.8x the time per keyframe
+        with it off (`bench pipeline` measures both in the same run)."""
         import onnxruntime as ort
 
         if precision not in PRECISIONS:
@@ -112,6 +118,7 @@ class DepthModel:
         so = ort.SessionOptions()
         so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.encoder = ort.InferenceSession(str(verified_path(self.dir, files["encoder"])), so,
                                             providers=["CPUExecutionProvider"])

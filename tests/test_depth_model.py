@@ -89,6 +89,22 @@ def test_int8_runs_and_stays_close_to_fp32(packaged):
     assert np.median(rel) < 0.05
 
 
+def test_spinning_threads_are_off_unless_asked_for_and_change_no_depth(packaged):
+    """`DepthModel` turns onnxruntime's spin-waiting worker threads off in both sessions (a
+    pipeline-speed choice, see its docstring); the depths do not depend on it."""
+    _, out, seq = packaged
+    res = {}
+    for spin in (False, True):
+        model = DepthModel(out, "fp32", spinning=spin)
+        for sess in (model.encoder, model.predictor):
+            assert sess.get_session_options().get_session_config_entry(
+                "session.intra_op.allow_spinning") == ("1" if spin else "0")
+        p = [model.prepare(seq.rgb[j], seq.K[j]) for j in (8, 7, 5, 3, 1)]
+        f = [model.encode(x) for x in p]
+        res[spin] = model.predict(p[0], f[0], f[1:], seq.poses[8], [seq.poses[j] for j in (7, 5, 3, 1)])
+    assert np.allclose(res[False], res[True], rtol=1e-5)
+
+
 def test_sha256_mismatch_and_bad_folders_are_refused(packaged, tmp_path):
     _, out, _ = packaged
     bad = tmp_path / "m"

@@ -172,17 +172,23 @@ def test_eval_model_scores_every_mode(room, tmp_path):
 
 
 def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
-    """`bench pipeline`: per-stage medians for edge int8 and fp32 and for int8 with the landmarks
-    after the prediction (the baseline of running them beside it), from the same run, the
-    ratios, and the machine it ran on, printed and in the JSON."""
+    """`bench pipeline`: per-stage medians for edge int8 and fp32, for int8 with the landmarks
+    after the prediction (the baseline of running them beside it) and for int8 with
+    onnxruntime's threads spinning, from the same run, the ratios, and the machine it ran on,
+    printed and in the JSON."""
     out = tmp_path / "b.json"
     r = subprocess.run([sys.executable, "-m", "edge_app.cli", "bench", "pipeline", "--dataset", str(room.path),
                         "--repeats", "1", "-q", "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "per keyframe" in r.stdout and "int8 / fp32" in r.stdout and "machine: " in r.stdout
+    assert "not spinning / spinning" in r.stdout
     res = json.loads(out.read_text())
     v = res["variants"]
-    assert set(v) == {"edge-int8", "edge-fp32", "edge-int8-lm-after"} and res["machine"]["cores"] >= 1
+    assert set(v) == {"edge-int8", "edge-fp32", "edge-int8-lm-after", "edge-int8-spinning"}
+    assert res["machine"]["cores"] >= 1
+    assert res["int8_over_int8_spinning"] == pytest.approx(
+        v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-spinning"]["per_keyframe_ms"], abs=1e-3)
+    assert v["edge-int8"]["keyframes"] == v["edge-int8-spinning"]["keyframes"]
     assert res["landmarks_beside_over_after"] == pytest.approx(
         v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-lm-after"]["per_keyframe_ms"], abs=1e-3)
     assert v["edge-int8"]["keyframes"] == v["edge-int8-lm-after"]["keyframes"]
