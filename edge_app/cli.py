@@ -336,7 +336,7 @@ def cmd_eval_revisit(args) -> int:
     seq = open_sequence(args.dataset)
     model = DepthModel(args.model, args.precision, threads=args.threads)
     res = evaluate_revisits(seq, model, split=args.split, trials=args.trials, seed=args.seed,
-                            log=(lambda *a: None) if args.quiet else print, out_dir=args.keep)
+                            log=_log(args), out_dir=args.keep)
     print(format_revisits(res))
     _write_json(args.json, res)
     return 0
