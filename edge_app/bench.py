@@ -128,8 +128,25 @@ def write_json(path, obj: dict) -> None:
     Path(path).write_text(json.dumps(obj, indent=1))
 
 
+def _feed(pipe, frames, realtime: bool, bar) -> list[float]:
+    """Hand `frames` to `pipe` back to back, or (`realtime`) each no earlier than its
+    timestamp after the first, as a live camera would; returns how late each frame was handed
+    over (s; 0 when on time): the lag of a pipeline that does not keep up."""
+    t0, ts0, lags = time.perf_counter(), frames[0].timestamp_s, []
+    for f in frames:
+        if realtime:
+            wait = t0 + (f.timestamp_s - ts0) - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            lags.append(max(0.0, -wait))
+        pipe.process(f)
+        bar.update()
+    pipe.wait_landmarks()
+    return lags
+
+
 def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=None, threads: int = 2,
-                   progress: bool = True, landmarks: bool = True) -> dict:
+                   progress: bool = True, landmarks: bool = True, realtime: bool = False) -> dict:
     """Incremental mode over the whole sequence `repeats` times per model variant (edge int8,
     edge fp32, and a paper-size model folder when given), frames decoded once beforehand;
     with the landmark stage as `run` has it, beside the hint render and prediction, and edge
@@ -138,7 +155,10 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     off). Reports per variant the median over repeats of each stage's median and of the
     per-keyframe wall time, and the ratios int8/fp32, landmarks beside/after, without/with
     spinning and edge/paper measured in the same run; the runs of the variants alternate, so a
-    machine's slow minute is shared."""
+    machine's slow minute is shared. `realtime`: frames are handed over at the sequence's own
+    rate (its timestamps) instead of back to back, so that work done between keyframes, e.g.
+    the landmarks, happens while a live pipeline would be waiting for frames; the frames'
+    largest lag is reported too."""
     from tqdm import tqdm
     from .depth_model import DepthModel
     from .pipeline import DepthPipeline
@@ -155,19 +175,23 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
         variants.append(("edge-int8-lm-after", model_dir, "int8", False, False))
     if paper_dir is not None:
         variants.append(("paper-fp32", paper_dir, "fp32", True, False))
+    ts = np.array([f.timestamp_s for f in frames])
+    if realtime and (len(frames) < 2 or not np.all(np.isfinite(ts)) or np.any(np.diff(ts) < 0)):
+        raise ValueError(f"{seq.path}: --realtime needs finite, ordered frame timestamps")
     out = {"machine": machine_info(), "dataset": str(seq.path), "frames": len(frames), "repeats": repeats,
-           "threads": threads,
+           "threads": threads, "realtime": realtime,
            "decode_per_frame": _stats_ms(t_dec), "variants": {}}
     models = {name: DepthModel(d, prec, threads=threads, spinning=spin) for name, d, prec, _, spin in variants}
     runs: dict = {name: [] for name, *_ in variants}
+    lags: dict = {name: [] for name, *_ in variants}
     for r in range(repeats):
         for name, _, _, alongside, _ in variants:
             if name == "paper-fp32" and r:
                 continue                                    # one run: it is 15x slower
             pipe = DepthPipeline(models[name], "incremental", landmarks=LandmarkBuilder() if landmarks else None,
                                  landmarks_alongside=alongside)
-            for f in tqdm(frames, desc=f"{name} run {r + 1}", unit="frame", disable=not progress):
-                pipe.process(f)
+            with tqdm(total=len(frames), desc=f"{name} run {r + 1}", unit="frame", disable=not progress) as bar:
+                lags[name] += _feed(pipe, frames, realtime, bar)
             runs[name].append(pipe.stats.summary())
     for name, rs in runs.items():
         stages = sorted({k for s in rs for k in s["stages_ms"]})
@@ -177,6 +201,8 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
             "per_keyframe_p95_ms": float(np.median([s["per_keyframe_ms"]["p95"] for s in rs])),
             "stages_ms": {k: float(np.median([s["stages_ms"][k]["median"] for s in rs if k in s["stages_ms"]]))
                           for k in stages}}
+        if realtime:
+            out["variants"][name]["max_frame_lag_ms"] = round(1000 * max(lags[name]), 1)
     v = out["variants"]
     out["int8_over_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-fp32"]["per_keyframe_ms"], 3)
     out["int8_over_int8_spinning"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-spinning"]["per_keyframe_ms"], 3)
@@ -193,10 +219,13 @@ def format_bench_pipeline(r: dict) -> str:
     w = max(13, max(len(n) for n in names) + 2)
     stages = ["keyframe", "encoder", "hint_render", "predict", "fusion", "landmarks"]
     head = f"{'stage (median ms)':20s}" + "".join(f"{n:>{w}s}" for n in names)
-    lines = [f"pipeline benchmark: incremental mode on {r['dataset']} ({r['frames']} frames, "
+    lines = [f"pipeline benchmark: incremental mode on {r['dataset']} ({r['frames']} frames "
+             f"{'at their own rate' if r.get('realtime') else 'back to back'}, "
              f"{r['threads']} threads, median over {r['repeats']} runs)", head, "-" * len(head)]
     rows = [(s, lambda v, s=s: v["stages_ms"].get(s, float("nan"))) for s in stages]
     rows += [("per keyframe (wall)", lambda v: v["per_keyframe_ms"]), ("per keyframe p95", lambda v: v["per_keyframe_p95_ms"])]
+    if r.get("realtime"):
+        rows.append(("largest frame lag", lambda v: v["max_frame_lag_ms"]))
     for label, get in rows:
         lines.append(f"{label:20s}" + "".join(f"{get(r['variants'][n]):{w}.2f}" for n in names))
     lines.append(f"decode per frame (not per keyframe): {r['decode_per_frame']['median_ms']:.1f} ms median")

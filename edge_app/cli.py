@@ -452,7 +452,8 @@ def cmd_bench_pipeline(args) -> int:
     from .bench import bench_pipeline, format_bench_pipeline
     from .datasets import open_sequence
     r = bench_pipeline(open_sequence(args.dataset), args.model, repeats=args.repeats, paper_dir=args.paper_model,
-                       threads=args.threads, progress=not args.quiet, landmarks=not args.no_landmarks)
+                       threads=args.threads, progress=not args.quiet, landmarks=not args.no_landmarks,
+                       realtime=args.realtime)
     return _report(format_bench_pipeline(r), r, args.json)
 
 
@@ -653,6 +654,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-landmarks", action="store_true", help="without the landmark stage (run's default has it)")
+    p.add_argument("--realtime", action="store_true",
+                   help="hand frames over at the sequence's own rate, as a live camera does (default: back to back)")
     p.add_argument("--json", default=None)
 
     p = add(sub, "devices", cmd_devices, "list attached OAK devices and the firmware_cfg configuration each would use")

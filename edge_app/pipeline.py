@@ -93,19 +93,15 @@ _WORKER: Optional[ThreadPoolExecutor] = None
 
 
 def _landmark_worker() -> ThreadPoolExecutor:
-    """One background thread for the landmark stage. ORB, matching and the onnxruntime and
-    Open3D calls release the GIL, so the landmarks of a keyframe run beside its hint render and
-    prediction on the other core instead of after them (`bench pipeline` measures the effect)."""
+    """One background thread for the landmark stage. ORB and matching release the GIL, so a
+    keyframe's landmarks are made while the pipeline goes on with the next frames instead of
+    holding up its depth (`bench pipeline` measures the effect)."""
     global _WORKER
     if _WORKER is None:
         _WORKER = ThreadPoolExecutor(1, thread_name_prefix="landmarks")
     return _WORKER
 
 
-def _join(job, t: dict) -> None:
-    """Wait for a landmark job (re-raising its error) and record its own time."""
-    if job is not None:
-        t["landmarks"] = job.result()[0]
 
 
 class DepthPipeline:
@@ -148,11 +144,23 @@ class DepthPipeline:
         self.marker_alignment: Optional[dict] = None
         # optional `visual_reloc.LandmarkBuilder`: every keyframe's features are triangulated
         # into the session's landmarks (stage "landmarks") and, before an alignment, handed
-        # to the aligner; once nothing waits for them they are made beside the hint render and
-        # prediction (`landmarks_alongside=False`: after, in the same thread, the baseline that
-        # `bench pipeline` compares with)
+        # to the aligner; once nothing waits for them they are made in the background after
+        # the keyframe's depth (`landmarks_alongside=False`: in line after it, the baseline that
+        # `bench pipeline` compares with; see `wait_landmarks`)
         self.landmarks = landmarks
         self.landmarks_alongside = landmarks_alongside
+        self._landmark_job = None           # the last keyframe's landmarks while they are being made
+
+    def wait_landmarks(self) -> None:
+        """Wait for the landmarks being made in the background (re-raising their error) and
+        record their time; call before reading `landmarks`. Once nothing waits for them, a
+        keyframe's landmarks are made in the background after its depth is out, while the next
+        frames come in, and joined when the next keyframe's are handed over, after that
+        keyframe's depth: a live pipeline makes them while it would wait for frames (`bench
+        pipeline --realtime`)."""
+        job, self._landmark_job = self._landmark_job, None
+        if job is not None:
+            self.stats.add_time("landmarks", job.result()[0])
 
     def process(self, frame: Frame) -> Optional[Keyframe]:
         st = self.stats
@@ -188,28 +196,27 @@ class DepthPipeline:
         if self.keep_keyframes:
             self.kept.append(_KF(frame.frame_id, T, prep, feats))
         t["keyframe"] += (time.perf_counter() - t0) * 1000
-        job = None
+        background = False
         if self.landmarks is not None:          # every keyframe, also one without sources yet
             if self.map_T_session is None or not self.landmarks_alongside:   # an aligner may accept on them
+                self.wait_landmarks()           # the previous keyframe's first, so they are added in order
                 self._observe_features(frame, T, t)
-            else:                               # nothing waits for them: alongside hint and predict
-                job = _landmark_worker().submit(self._add_landmarks, frame, T)
-        if not sources:
-            _join(job, t)
-            st.no_sources += 1
-            return None
-        src_poses, src_feats = [p for p, _ in sources], [x for _, x in sources]
+            else:                               # nothing waits for them: after this keyframe's depth
+                background = True
         try:
+            if not sources:
+                st.no_sources += 1
+                return None
+            src_poses, src_feats = [p for p, _ in sources], [x for _, x in sources]
             kf = self._predict(frame.frame_id, prep, feats, T, src_feats, src_poses,
                                hint=self.mode != "no-hint" and self.map_T_session is not None,
                                min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed
                                else 0.0, t=t)
             self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))
-        except BaseException:
-            if job is not None:
-                job.exception()                 # let it finish; the prediction's error is the one raised
-            raise
-        _join(job, t)
+        finally:
+            if background:                      # made while the next frames come in
+                self.wait_landmarks()           # the previous keyframe's: at most one job at a time
+                self._landmark_job = _landmark_worker().submit(self._add_landmarks, frame, T)
         st.predicted += 1
         for k, v in t.items():
             if k != "encoder":
@@ -274,8 +281,9 @@ class DepthPipeline:
         self.stats.add_time("marker", (time.perf_counter() - t0) * 1000)
 
     def finish(self) -> None:
-        """End of the session: keyframes still waiting for an alignment go into a map of
-        their own (the stored map stays as it was)."""
+        """End of the session: the last landmarks are waited for, and keyframes still waiting
+        for an alignment go into a map of their own (the stored map stays as it was)."""
+        self.wait_landmarks()
         if self.map_T_session is None:
             self._settle(accepted=False)
 

@@ -119,6 +119,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
         info = store.save(location, tsdf, meta)
         if builder is not None and landmarks_ok:
             from .visual_reloc import Landmarks, VisualConfig
+            pipe.wait_landmarks()               # the last keyframe's may still be being made
             new = builder.landmarks.transformed(pipe.map_T_session)
             keep = stored_lm if (mode == "revisit" and stored_lm is not None) else Landmarks()
             info["landmarks"] = len(new) + len(keep)

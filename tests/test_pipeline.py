@@ -10,7 +10,7 @@ import pytest
 
 from edge_app.datasets import OwnSequence
 from edge_app.depth_io import read_depth_png
-from edge_app.depth_model import DepthModel
+from edge_app.depth_model import DEFAULT_MODEL_DIR, DepthModel
 from edge_app.map_store import MapStore
 from edge_app.metrics import DEPTH_KEYS
 from edge_app.pipeline import DepthPipeline
@@ -200,6 +200,20 @@ def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
                                                   abs=1e-3)
 
 
+def test_bench_pipeline_realtime_hands_frames_over_at_their_own_rate(room):
+    """`--realtime`: every run takes at least the sequence's own duration (40 frames at 10 fps),
+    each variant reports the frames' largest lag, and the table says how frames were fed."""
+    import time
+    from edge_app.bench import bench_pipeline, format_bench_pipeline
+    span_s = room.read(len(room) - 1).timestamp_s - room.read(0).timestamp_s
+    t0 = time.perf_counter()
+    res = bench_pipeline(room, DEFAULT_MODEL_DIR, repeats=1, progress=False, landmarks=False, realtime=True)
+    assert time.perf_counter() - t0 >= len(res["variants"]) * span_s > 0
+    assert res["realtime"] and all(v["max_frame_lag_ms"] >= 0 for v in res["variants"].values())
+    text = format_bench_pipeline(res)
+    assert "at their own rate" in text and "largest frame lag" in text
+
+
 def test_run_feeds_the_serial_link_with_each_keyframe(room, model, tmp_path):
     """run_session -> ObstacleSender over a real pty -> FakeRobot: the last decoded message holds
     the obstacle distances of the last predicted keyframe's depth."""
@@ -247,7 +261,6 @@ def test_record_in_manifest_keeps_the_files_valid_and_compares_the_precisions(tm
     """`eval model --record`: the table goes into the manifest with the machine it was measured
     on; with both precisions recorded, the int8 change of Abs Rel per mode; the model still loads."""
     import shutil
-    from edge_app.depth_model import DEFAULT_MODEL_DIR
     from edge_app.model_eval import record_in_manifest
     d = tmp_path / "edge"
     shutil.copytree(DEFAULT_MODEL_DIR, d)
@@ -280,6 +293,7 @@ def test_landmarks_beside_the_prediction_are_the_landmarks_after_it(room, model)
         lm.threads = []
         pipe = DepthPipeline(model, "incremental", landmarks=lm, landmarks_alongside=alongside)
         kfs = [k for k in map(pipe.process, frames) if k is not None]
+        pipe.finish()
         out[alongside] = (kfs, pipe.landmarks.landmarks, pipe.stats.summary())
         main = threading.main_thread().name
         assert lm.threads and all((t != main) == alongside for t in lm.threads), lm.threads
