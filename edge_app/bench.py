@@ -149,11 +149,11 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
                    progress: bool = True, landmarks: bool = True, realtime: bool = False) -> dict:
     """Incremental mode over the whole sequence `repeats` times per model variant (edge int8,
     edge fp32, and a paper-size model folder when given), frames decoded once beforehand;
-    with the landmark stage as `run` has it, beside the hint render and prediction, and edge
-    int8 once more with the landmarks after them (`landmarks=False`: without landmarks), and
+    with the landmark stage as `run` has it, in the background after each keyframe's depth, and
+    edge int8 once more with the landmarks in line after it (`landmarks=False`: without them), and
     edge int8 with onnxruntime's spinning worker threads (its default, which `DepthModel` turns
     off). Reports per variant the median over repeats of each stage's median and of the
-    per-keyframe wall time, and the ratios int8/fp32, landmarks beside/after, without/with
+    per-keyframe wall time, and the ratios int8/fp32, landmarks background/in line, without/with
     spinning and edge/paper measured in the same run; the runs of the variants alternate, so a
     machine's slow minute is shared. `realtime`: frames are handed over at the sequence's own
     rate (its timestamps) instead of back to back, so that work done between keyframes, e.g.
@@ -168,7 +168,7 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
         t0 = time.perf_counter()
         frames.append(seq.read(i))
         t_dec.append(time.perf_counter() - t0)
-    # name, folder, precision, landmarks beside the prediction, onnxruntime threads spinning
+    # name, folder, precision, landmarks in the background, onnxruntime threads spinning
     variants = [("edge-int8", model_dir, "int8", True, False), ("edge-fp32", model_dir, "fp32", True, False),
                 ("edge-int8-spinning", model_dir, "int8", True, True)]
     if landmarks:
@@ -207,7 +207,7 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     out["int8_over_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-fp32"]["per_keyframe_ms"], 3)
     out["int8_over_int8_spinning"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-spinning"]["per_keyframe_ms"], 3)
     if "edge-int8-lm-after" in v:
-        out["landmarks_beside_over_after"] = round(v["edge-int8"]["per_keyframe_ms"]
+        out["landmarks_background_over_inline"] = round(v["edge-int8"]["per_keyframe_ms"]
                                                    / v["edge-int8-lm-after"]["per_keyframe_ms"], 3)
     if "paper-fp32" in v:
         out["edge_int8_over_paper_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["paper-fp32"]["per_keyframe_ms"], 4)
@@ -229,8 +229,9 @@ def format_bench_pipeline(r: dict) -> str:
     for label, get in rows:
         lines.append(f"{label:20s}" + "".join(f"{get(r['variants'][n]):{w}.2f}" for n in names))
     lines.append(f"decode per frame (not per keyframe): {r['decode_per_frame']['median_ms']:.1f} ms median")
-    if "landmarks_beside_over_after" in r:
-        lines.append(f"landmarks beside / after the prediction (edge int8): {r['landmarks_beside_over_after']:.2f}")
+    if "landmarks_background_over_inline" in r:
+        lines.append("landmarks in the background / in line after the depth (edge int8): "
+                     f"{r['landmarks_background_over_inline']:.2f}")
     lines.append(f"onnxruntime threads not spinning / spinning (edge int8): {r['int8_over_int8_spinning']:.2f}")
     lines.append(f"int8 / fp32 per keyframe: {r['int8_over_fp32']:.2f}" +
                  (f"; edge int8 / paper-size fp32: {r['edge_int8_over_paper_fp32']:.3f}"

@@ -97,7 +97,7 @@ class DepthModel:
         """`spinning`: let onnxruntime's idle worker threads spin-wait for the next run (its
         default). Off here: each session has its own pool, and on 2 cores the spinning threads
         of one session took the cores from the other session, from Open3D's hint render and
-        fusion and from the landmark thread. With it off the pipeline took 0.66-0.74x the time
+        fusion and from the landmark thread. With it off the pipeline took 0.60-0.86x the time
         per keyframe (`bench pipeline`, which measures both in the same run; 2 cores, README)."""
         import onnxruntime as ort
 

@@ -102,8 +102,6 @@ def _landmark_worker() -> ThreadPoolExecutor:
     return _WORKER
 
 
-
-
 class DepthPipeline:
     """Feed frames in order with `process`; returns a `Keyframe` for each predicted keyframe
     (poses in the session's world frame). `tsdf` is the map to render hints from and fuse into

@@ -173,7 +173,7 @@ def test_eval_model_scores_every_mode(room, tmp_path):
 
 def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
     """`bench pipeline`: per-stage medians for edge int8 and fp32, for int8 with the landmarks
-    after the prediction (the baseline of running them beside it) and for int8 with
+    in line after the depth (the baseline of making them in the background) and for int8 with
     onnxruntime's threads spinning, from the same run, the ratios, and the machine it ran on,
     printed and in the JSON."""
     out = tmp_path / "b.json"
@@ -189,7 +189,7 @@ def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
     assert res["int8_over_int8_spinning"] == pytest.approx(
         v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-spinning"]["per_keyframe_ms"], abs=1e-3)
     assert v["edge-int8"]["keyframes"] == v["edge-int8-spinning"]["keyframes"]
-    assert res["landmarks_beside_over_after"] == pytest.approx(
+    assert res["landmarks_background_over_inline"] == pytest.approx(
         v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-lm-after"]["per_keyframe_ms"], abs=1e-3)
     assert v["edge-int8"]["keyframes"] == v["edge-int8-lm-after"]["keyframes"]
     for name in v:
@@ -276,7 +276,7 @@ def test_record_in_manifest_keeps_the_files_valid_and_compares_the_precisions(tm
         record_in_manifest(d, "../x", "int8", [], "a room")
 
 
-def test_landmarks_beside_the_prediction_are_the_landmarks_after_it(room, model):
+def test_landmarks_made_in_the_background_are_the_landmarks_made_in_line(room, model):
     """The landmark stage in its background thread builds exactly what it builds in line, and
     the depths do not change; its errors still reach the caller."""
     import threading
