@@ -597,8 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")
     p.add_argument("--no-landmarks", action="store_true",
-                   help="do not triangulate image features into the location's landmarks (saves ~12 ms per "
-                        "keyframe, bench pipeline on 7-Scenes; a revisit then relocalises from geometry alone)")
+                   help="do not triangulate image features into the location's landmarks (13-21 ms per keyframe "
+                        "in line, bench pipeline on 7-Scenes, made in the background after each keyframe's "
+                        "depth; a revisit then relocalises from geometry alone)")
     p.add_argument("--marker-size", type=float, default=None,
                    help="look for an ArUco marker of this side (m) fixed at the site: recorded in the map on a "
                         "first visit, aligns a revisit as soon as it is seen")
