@@ -214,12 +214,15 @@ class DepthPipeline:
         finally:
             if background:                      # made while the next frames come in
                 self.wait_landmarks()           # the previous keyframe's: at most one job at a time
-                self._landmark_job = _landmark_worker().submit(self._add_landmarks, frame, T)
+                # copies: the caller may reuse the frame's buffers once `process` returns
+                self._landmark_job = _landmark_worker().submit(self._add_landmarks, frame.rgb_hw3.copy(),
+                                                               np.array(frame.K_33), T.copy())
         st.predicted += 1
         for k, v in t.items():
             if k != "encoder":
                 st.add_time(k, v)
-        # wall clock, not the sum of the stages: the landmarks may have run beside the others
+        # wall clock, not the sum of the stages: it includes any wait for the previous
+        # keyframe's landmarks, made in the background
         st.keyframe_total_ms.append((time.perf_counter() - t_start) * 1000)
         st.hint_coverage.append(kf.hint_coverage)
         return kf
@@ -254,7 +257,7 @@ class DepthPipeline:
         """Triangulate the keyframe's features into the session's landmarks; before an
         alignment, give them to the aligner (a visual aligner can accept here, so this very
         keyframe already gets the stored map's hint)."""
-        t["landmarks"], features = self._add_landmarks(frame, T)
+        t["landmarks"], features = self._add_landmarks(frame.rgb_hw3, frame.K_33, T)
         if self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe"):
             t0 = time.perf_counter()
             self.aligner.observe(features)
@@ -262,10 +265,10 @@ class DepthPipeline:
                 self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "visual")
             t["relocalise"] = (time.perf_counter() - t0) * 1000
 
-    def _add_landmarks(self, frame: Frame, T: np.ndarray):
+    def _add_landmarks(self, rgb_hw3: np.ndarray, K_33: np.ndarray, T: np.ndarray):
         """(ms, features): the keyframe's features triangulated into the session's landmarks."""
         t0 = time.perf_counter()
-        features = self.landmarks.add_keyframe(frame.rgb_hw3, frame.K_33, T)
+        features = self.landmarks.add_keyframe(rgb_hw3, K_33, T)
         return (time.perf_counter() - t0) * 1000, features
 
     def _observe_marker(self, frame: Frame, T: np.ndarray) -> None:

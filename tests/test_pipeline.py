@@ -278,7 +278,9 @@ def test_record_in_manifest_keeps_the_files_valid_and_compares_the_precisions(tm
 
 def test_landmarks_made_in_the_background_are_the_landmarks_made_in_line(room, model):
     """The landmark stage in its background thread builds exactly what it builds in line, and
-    the depths do not change; its errors still reach the caller."""
+    the depths do not change, also when the caller overwrites a frame's image once `process`
+    has returned (as a source reusing its buffers would); its errors still reach the caller."""
+    import dataclasses
     import threading
     from edge_app.visual_reloc import LandmarkBuilder
 
@@ -292,7 +294,12 @@ def test_landmarks_made_in_the_background_are_the_landmarks_made_in_line(room, m
         lm = Recording()
         lm.threads = []
         pipe = DepthPipeline(model, "incremental", landmarks=lm, landmarks_alongside=alongside)
-        kfs = [k for k in map(pipe.process, frames) if k is not None]
+        kfs = []
+        for f in frames:
+            f = dataclasses.replace(f, rgb_hw3=f.rgb_hw3.copy())
+            kfs.append(pipe.process(f))
+            f.rgb_hw3[:] = 0                            # the source's buffer, reused
+        kfs = [k for k in kfs if k is not None]
         pipe.finish()
         out[alongside] = (kfs, pipe.landmarks.landmarks, pipe.stats.summary())
         main = threading.main_thread().name
