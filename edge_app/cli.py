@@ -132,6 +132,7 @@ def cmd_run(args) -> int:
                               ground_truth=None if args.no_metrics else gt,
                               progress=None if args.quiet else _progress, hint_band_px=args.hint_band,
                               relocalise=not args.same_world, marker=marker, landmarks=not args.no_landmarks,
+                              align_in_line=args.align_in_line,
                               on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
@@ -596,6 +597,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--same-world", action="store_true",
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")
+    p.add_argument("--align-in-line", action="store_true",
+                   help="revisit: run the geometric relocalisation attempts in the pipeline's thread, so each "
+                        "lands at the keyframe that started it (reproducible replays; each attempt stalls the "
+                        "session for its 5-20 s); default: in the background, taking effect when done")
     p.add_argument("--no-landmarks", action="store_true",
                    help="do not triangulate image features into the location's landmarks (13-21 ms per keyframe "
                         "in line, bench pipeline on 7-Scenes, made in the background after each keyframe's "

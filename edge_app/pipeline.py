@@ -282,9 +282,15 @@ class DepthPipeline:
         self.stats.add_time("marker", (time.perf_counter() - t0) * 1000)
 
     def finish(self) -> None:
-        """End of the session: the last landmarks are waited for, and keyframes still waiting
-        for an alignment go into a map of their own (the stored map stays as it was)."""
+        """End of the session: the last landmarks are waited for, so is an aligner's work in
+        flight (an alignment it accepts still serves the kept keyframes, which then land in
+        `revised`), and keyframes still waiting for an alignment go into a map of their own
+        (the stored map stays as it was)."""
         self.wait_landmarks()
+        if self.aligner is not None and hasattr(self.aligner, "finish"):
+            self.aligner.finish()
+            if self.map_T_session is None and self.aligner.accepted is not None:
+                self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "geometry")
         if self.map_T_session is None:
             self._settle(accepted=False)
 

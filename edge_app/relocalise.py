@@ -36,9 +36,11 @@ depth is noisier: re-measure with the shipped model's depth before relying on th
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -136,6 +138,7 @@ class Alignment:
     session_extent_m: float = 0.0
     time_s: float = 0.0            # wall time of this attempt (RevisitAligner: incl. the cloud)
     keyframes: int = 0             # session keyframes seen at this attempt (RevisitAligner)
+    ready_keyframes: int = 0       # RevisitAligner: keyframes seen when it took effect (background: later)
     kind: str = "attempt"          # "attempt" (RANSAC + ICP), "confirm" (RevisitAligner), "visual"
     confirmed: bool = False        # RevisitAligner: accepted and confirmed by later keyframes
     inliers: int = 0               # visual: landmark matches consistent with the transform
@@ -387,12 +390,14 @@ class Relocaliser:
         return why
 
     # ------------------------------------------------------------------ attempt
-    def try_align(self, session_pc: o3d.geometry.PointCloud, views=None, seed: Optional[int] = None) -> Alignment:
+    def try_align(self, session_pc: o3d.geometry.PointCloud, views=None, seed: Optional[int] = None,
+                  stop: Optional[Callable[[], bool]] = None) -> Alignment:
         """One attempt: `map_T_session` for a session cloud (session world frame, metres, with
         normals, e.g. from `session_cloud`). `views`: optional [(depth_hw, K_33,
         session_T_cam)] of the keyframes in the cloud, enabling the visibility check (and the
         lower fitness floor). Never raises for "not found": returns accepted=False with the
-        reasons. Deterministic for a given seed (default: the Relocaliser's)."""
+        reasons. Deterministic for a given seed (default: the Relocaliser's). `stop`: asked
+        before and after each RANSAC run; True ends the attempt there, refused ("stopped")."""
         t0 = time.perf_counter()
         cfg = self.config
         n = len(session_pc.points)
@@ -416,7 +421,11 @@ class Relocaliser:
         base_seed = self.seed if seed is None else int(seed)
         best, best_key = None, None
         for k in range(max(1, cfg.ransac_restarts)):
+            if stop is not None and stop():
+                break
             T = _deterministic_ransac(src_down, self._map_down, src_fpfh, self._map_fpfh, dist, cfg, base_seed + k)
+            if stop is not None and stop():
+                break
             T = self.refine(session_pc, T)
             cand = Alignment(False, "", map_T_session=T, n_session_points=n, session_extent_m=extent)
             cand.fitness, cand.rmse_m, cand.constraint = self._score(session_pc, T)
@@ -429,6 +438,9 @@ class Relocaliser:
             key = (cand.accepted, cand.fitness)  # an accepted candidate first, then fitness
             if best is None or key > best_key:
                 best, best_key = cand, key
+        if stop is not None and stop():
+            out.reason = "stopped: no alignment needed any more"
+            best = out
         best.time_s = time.perf_counter() - t0
         return best
 
@@ -466,11 +478,20 @@ class RevisitAligner(AlignerProgress):
     Confirmed -> `accepted` (later keyframes are ignored); not confirmed -> dropped (if the
     independent attempt passed on its own elsewhere, it becomes the tentative one), the next
     attempt after `retry_after_keyframes`. After `give_up_after_keyframes` without a
-    confirmed alignment, `gave_up` is set. Each attempt uses the last `max_session_keyframes`."""
+    confirmed alignment, `gave_up` is set. Each attempt uses the last `max_session_keyframes`.
 
-    def __init__(self, relocaliser: Relocaliser, method: str = "tsdf"):
+    `background=True`: attempts and confirmations run in a worker thread on a snapshot of
+    the keyframes, and `add_keyframe` returns at once; a finished one takes effect at the
+    next `add_keyframe` (its `ready_keyframes`), and `finish` waits for the one in flight.
+    Why: one attempt takes 5-20 s on 2 cores (RANSAC and ICP, which release the GIL), and a
+    live session must go on predicting meanwhile. What it finds is the same as in line; only
+    the keyframe at which it lands depends on the machine's speed. False (in line): every
+    result lands at the keyframe that started it (reproducible replays and tests)."""
+
+    def __init__(self, relocaliser: Relocaliser, method: str = "tsdf", background: bool = False):
         self.reloc = relocaliser
         self.method = method
+        self.background = background
         self.depths: list = []
         self.Ks: list = []
         self.poses: list = []
@@ -480,19 +501,18 @@ class RevisitAligner(AlignerProgress):
         self.keyframes_seen = 0
         self.gave_up = False
         self._next_at = relocaliser.config.first_attempt_keyframes
+        self._job = None                       # background: (Future, apply) of the one in flight
+        self._cancelled = threading.Event()
 
-    def _views(self, last: Optional[int] = None) -> list:
-        v = list(zip(self.depths, self.Ks, self.poses))
-        return v if last is None else v[len(v) - last:]
-
-    def _cloud(self):
-        cfg = self.reloc.config
-        return session_cloud(self.depths, self.Ks, self.poses, cfg.session_voxel_m, cfg.depth_max_m, self.method)
+    @property
+    def in_flight(self) -> bool:
+        """A background attempt or confirmation is running."""
+        return self._job is not None
 
     def add_keyframe(self, depth_hw: np.ndarray, K_33: np.ndarray, session_T_cam: np.ndarray) -> Optional[Alignment]:
         """Add one keyframe (depth float32 metres at any size with its K, pose in the session
-        world). Returns the Alignment of the attempt or confirmation made at this keyframe,
-        else None. `accepted` is set once an alignment is confirmed."""
+        world). Returns the Alignment of the attempt or confirmation that took effect at this
+        keyframe, else None. `accepted` is set once an alignment is confirmed."""
         if self.done:
             return None
         cfg = self.reloc.config
@@ -502,47 +522,99 @@ class RevisitAligner(AlignerProgress):
         self.keyframes_seen += 1
         if len(self.depths) > cfg.max_session_keyframes:
             del self.depths[0], self.Ks[0], self.poses[0]
-        out = None
-        if self.tentative is not None and self.keyframes_seen >= self._next_at:
-            out = self._confirm()
-        if self.tentative is None and self.accepted is None and self.keyframes_seen >= self._next_at:
-            out = self._attempt()
-        if (self.accepted is None and cfg.give_up_after_keyframes is not None
+        out = self._collect(wait=False)
+        if self._job is None and self.tentative is not None and self.keyframes_seen >= self._next_at:
+            out = self._start(self._confirm, self._apply_confirm, self.tentative) or out
+        if (self._job is None and self.tentative is None and self.accepted is None
+                and self.keyframes_seen >= self._next_at):
+            out = self._start(self._attempt, self._apply_attempt) or out
+        if (self.accepted is None and self._job is None and cfg.give_up_after_keyframes is not None
                 and self.keyframes_seen >= cfg.give_up_after_keyframes):
             self.gave_up = True
         return out
 
-    def _attempt(self) -> Alignment:
+    def finish(self) -> Optional[Alignment]:
+        """End of the session: wait for the attempt in flight and let it take effect (no
+        further keyframes come, so a tentative alignment stays unconfirmed)."""
+        return self._collect(wait=True)
+
+    def wait(self) -> None:
+        """Block until the attempt in flight (if any) has finished; it still takes effect only
+        at the next `add_keyframe` or `finish`, as it would have without the wait."""
+        if self._job is not None:
+            self._job[0].exception()
+
+    def cancel(self) -> None:
+        """No alignment is needed any more (another aligner accepted): the attempt in flight
+        stops at its next step, is refused, and no new one starts."""
+        self._cancelled.set()
+        self.gave_up = self.accepted is None
+
+    # ------------------------------------------------------------------ running
+    def _start(self, compute, apply, *args) -> Optional[Alignment]:
+        """Compute on a snapshot of the keyframes: in line (then applied and returned) or in
+        the background worker (None now; applied by `_collect`)."""
+        snap = (list(self.depths), list(self.Ks), list(self.poses), self.keyframes_seen,
+                self.reloc.seed + 1000 * len(self.attempts))
+        if not self.background:
+            return apply(compute(snap, *args))
+        self._job = (_aligner_worker().submit(compute, snap, *args), apply)
+        return None
+
+    def _collect(self, wait: bool) -> Optional[Alignment]:
+        if self._job is None or not (wait or self._job[0].done()):
+            return None
+        (future, apply), self._job = self._job, None
+        result = future.result()
+        if self._cancelled.is_set():            # recorded as it came out, but it changes nothing now
+            a = result[0] if isinstance(result, tuple) else result
+            a.ready_keyframes = self.keyframes_seen
+            self.attempts.append(a)
+            return a
+        return apply(result)
+
+    def _session_cloud(self, snap):
         cfg = self.reloc.config
+        depths, Ks, poses = snap[:3]
+        return session_cloud(depths, Ks, poses, cfg.session_voxel_m, cfg.depth_max_m, self.method)
+
+    def _attempt(self, snap) -> Alignment:
         t0 = time.perf_counter()
-        a = self.reloc.try_align(self._cloud(), views=self._views())
+        a = self.reloc.try_align(self._session_cloud(snap), views=list(zip(*snap[:3])),
+                                 stop=self._cancelled.is_set)
         a.time_s = time.perf_counter() - t0
-        a.keyframes = self.keyframes_seen
+        a.keyframes = snap[3]
+        return a
+
+    def _apply_attempt(self, a: Alignment) -> Alignment:
+        cfg = self.reloc.config
+        a.ready_keyframes = self.keyframes_seen
         self.attempts.append(a)
         if a.accepted and cfg.confirm_keyframes > 0:
             self.tentative = a
-            self._next_at = self.keyframes_seen + cfg.confirm_keyframes
+            self._next_at = max(a.keyframes + cfg.confirm_keyframes, self.keyframes_seen + 1)
         elif a.accepted:
             a.confirmed = True
             self.accepted = a
         else:
-            self._next_at = self.keyframes_seen + cfg.retry_after_keyframes
+            self._next_at = max(a.keyframes + cfg.retry_after_keyframes, self.keyframes_seen + 1)
         return a
 
-    def _confirm(self) -> Alignment:
+    def _confirm(self, snap, tent: Alignment) -> tuple[Alignment, str]:
         """An independent attempt (fresh RANSAC seed) on the grown cloud must be accepted and
         land within confirm_max_shift_m / confirm_max_rot_deg of the tentative alignment,
-        and the keyframes added since must agree with the map under it on their own."""
+        and the keyframes added since must agree with the map under it on their own.
+        (the confirmation, "confirmed" | "relocated" | "dropped")."""
         cfg = self.reloc.config
         t0 = time.perf_counter()
-        tent = self.tentative
-        n_new = min(self.keyframes_seen - tent.keyframes, len(self.depths))
-        pc = self._cloud()
-        seed = self.reloc.seed + 1000 * len(self.attempts)
-        c = self.reloc.try_align(pc, views=self._views(), seed=seed)
-        c.kind, c.keyframes = "confirm", self.keyframes_seen
+        views = list(zip(*snap[:3]))
+        seen = snap[3]
+        n_new = min(seen - tent.keyframes, len(views))
+        pc = self._session_cloud(snap)
+        c = self.reloc.try_align(pc, views=views, seed=snap[4], stop=self._cancelled.is_set)
+        c.kind, c.keyframes = "confirm", seen
         shift_m, rot_deg = alignment_error(c.map_T_session, tent.map_T_session, np.asarray(pc.points))
-        agree, see, overlap = self.reloc.visibility(self._views(n_new), c.map_T_session)
+        agree, see, overlap = self.reloc.visibility(views[len(views) - n_new:], c.map_T_session)
         why = []
         if not c.accepted:
             why.append(f"the independent attempt was refused ({c.reason})")
@@ -555,22 +627,45 @@ class RevisitAligner(AlignerProgress):
             relocated = c.accepted and (shift_m > cfg.confirm_max_shift_m or rot_deg > cfg.confirm_max_rot_deg)
             c.accepted = False
             c.reason = "tentative alignment not confirmed: " + "; ".join(why)
+            verdict = "dropped"
             if relocated:  # the independent attempt passed on its own: it becomes the tentative one
                 c.reason += "; that attempt is now the tentative alignment"
-                self.tentative = dataclasses.replace(c, accepted=True, kind="attempt", reason="accepted")
-                self._next_at = self.keyframes_seen + cfg.confirm_keyframes
-            else:
-                self.tentative = None
-                self._next_at = self.keyframes_seen + cfg.retry_after_keyframes
+                verdict = "relocated"
         else:
             c.confirmed = True
-            c.reason = (f"accepted at {tent.keyframes} keyframes, confirmed at {self.keyframes_seen} by an "
+            c.reason = (f"accepted at {tent.keyframes} keyframes, confirmed at {seen} by an "
                         f"independent attempt ({shift_m * 100:.1f} cm / {rot_deg:.2f} deg apart)")
+            verdict = "confirmed"
+        c.time_s = time.perf_counter() - t0
+        return c, verdict
+
+    def _apply_confirm(self, result: tuple[Alignment, str]) -> Alignment:
+        cfg = self.reloc.config
+        c, verdict = result
+        c.ready_keyframes = self.keyframes_seen
+        if verdict == "confirmed":
             self.accepted = c
             self.tentative = None
-        c.time_s = time.perf_counter() - t0
+        elif verdict == "relocated":
+            self.tentative = dataclasses.replace(c, accepted=True, kind="attempt", reason="accepted")
+            self._next_at = max(c.keyframes + cfg.confirm_keyframes, self.keyframes_seen + 1)
+        else:
+            self.tentative = None
+            self._next_at = max(c.keyframes + cfg.retry_after_keyframes, self.keyframes_seen + 1)
         self.attempts.append(c)
         return c
+
+
+_WORKER: Optional[ThreadPoolExecutor] = None
+
+
+def _aligner_worker() -> ThreadPoolExecutor:
+    """The one thread background attempts run in (one at a time per process: each pins
+    Open3D to one thread for its RANSAC, see `_deterministic_ransac`)."""
+    global _WORKER
+    if _WORKER is None:
+        _WORKER = ThreadPoolExecutor(1, thread_name_prefix="relocalise")
+    return _WORKER
 
 
 # ---------------------------------------------------------------- metadata

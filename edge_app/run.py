@@ -84,7 +84,7 @@ def timing_table(summary: dict) -> str:
 def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, store: MapStore,
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
                 hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None,
-                landmarks: bool = True) -> dict:
+                landmarks: bool = True, align_in_line: bool = False) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
@@ -99,6 +99,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     `landmarks` (streaming modes with a location): triangulate the keyframes' image features
     into landmarks stored next to the map (`edge_app.visual_reloc`); a revisit is then
     relocalised from them as well as from geometry, whichever accepts first.
+    `align_in_line`: run the geometric alignment attempts in the pipeline's thread, so that each
+    lands at the keyframe that started it (reproducible replays; a live session stalls for the
+    5-20 s an attempt takes). Default: in a background thread, taking effect when done.
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
@@ -185,7 +188,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 reloc = Relocaliser(tsdf)
                 visual = (VisualAligner(stored_lm, stored_map=tsdf) if stored_lm is not None and len(stored_lm)
                           else None)
-                aligner = FirstAccepted(visual, RevisitAligner(reloc))
+                aligner = FirstAccepted(visual, RevisitAligner(reloc, background=not align_in_line))
                 log(f"revisit: relocalising against {location!r} ({tsdf.num_blocks} blocks, "
                     f"{len(stored_lm) if visual else 'no'} landmarks; map features in "
                     f"{time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
@@ -221,6 +224,12 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             log(f"interrupted after {pipe.stats.frames} frames: saving the map and outputs")
             extra["interrupted"] = True
         pipe.finish()
+        for r in pipe.revised:                  # aligned by an attempt that ended with the session
+            outputs.add(r)
+        pipe.revised.clear()
+        if aligner is not None and reloc_wall_s is None and not pipe.relocalisation_failed:
+            reloc_wall_s = time.perf_counter() - t_start
+            log(_reloc_line(pipe, reloc_wall_s))
         if aligner is not None:
             extra["relocalisation"] = _reloc_summary(pipe, aligner, reloc_wall_s)
             if pipe.relocalisation_failed:

@@ -17,6 +17,8 @@ with and without the correction, `sample_offset_vox`).
 """
 from __future__ import annotations
 
+import functools
+import threading
 from dataclasses import asdict, dataclass
 from typing import Optional
 
@@ -80,8 +82,21 @@ def _rotate(pts_n3: np.ndarray, R_33: np.ndarray) -> np.ndarray:
     return (pts_n3[:, 0:1] * R_33[:, 0] + pts_n3[:, 1:2] * R_33[:, 1] + pts_n3[:, 2:3] * R_33[:, 2]).astype(np.float32)
 
 
+def _locked(method):
+    """Run the method under the map's lock. Why: a revisit's geometric relocalisation renders
+    the stored map in a background thread (`relocalise.RevisitAligner(background=True)`) while
+    the pipeline may fuse into it or render it; Open3D's ray cast keeps a per-grid buffer and
+    the block caches here are reset by `integrate`."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+    return wrapper
+
+
 class TsdfMap:
-    """A growing sparse TSDF (voxel blocks allocated where depth is seen)."""
+    """A growing sparse TSDF (voxel blocks allocated where depth is seen). Safe to share
+    between threads: fusing, rendering, meshing and sampling hold the map's lock."""
 
     def __init__(self, config: TsdfConfig = TsdfConfig(), block_count: int = 4096):
         self.config = config
@@ -99,6 +114,7 @@ class TsdfMap:
         self._keys_cache: Optional[tuple[np.ndarray, np.ndarray]] = None  # reset when blocks are added
         self._lookup_cache: Optional[tuple] = None                            # likewise
         self._rays_cache: dict = {}   # (K, size) -> camera-frame pixel rays with z = 1
+        self._lock = threading.RLock()
 
     # ------------------------------------------------------------------ state
     @property
@@ -143,6 +159,7 @@ class TsdfMap:
                 self._lookup_cache = (origin, dims, table)
         return self._lookup_cache or None
 
+    @_locked
     def to_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keys N,3 int32, tsdf N,res³ float32, weight N,res³ float32), sorted by key."""
         keys, buf = self.block_keys_and_indices()
@@ -191,6 +208,7 @@ class TsdfMap:
         return buf.numpy().astype(np.int64)
 
     # ------------------------------------------------------------------ fusion
+    @_locked
     def integrate(self, depth_hw: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray,
                   confidence_hw: Optional[np.ndarray] = None, conflict_decay: float = 1.0) -> int:
         """Fuse one depth map (float32 metres, 0 = none; K for its size; camera-to-world pose).
@@ -288,6 +306,7 @@ class TsdfMap:
         return cand[front]
 
     # ------------------------------------------------------------------ rendering
+    @_locked
     def render(self, K_33: np.ndarray, world_T_cam: np.ndarray, size_wh: tuple[int, int] = (256, 192),
                min_confidence: float = 0.0, depth_max_m: float = 10.0, silhouette_band_px: int = 0,
                silhouette_rel: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -320,6 +339,7 @@ class TsdfMap:
         conf[drop] = 0
         return depth, conf
 
+    @_locked
     def ray_cast_depth(self, K_33: np.ndarray, world_T_cam: np.ndarray, size_wh: tuple[int, int],
                        depth_max_m: float = 10.0) -> np.ndarray:
         """Open3D's ray-cast depth over the culled blocks (float32 metres, (h, w), 0 or non-finite
@@ -402,6 +422,7 @@ class TsdfMap:
         return np.ascontiguousarray(keys[front[inside]], dtype=np.int32), fragments
 
     # ------------------------------------------------------------------ surfaces
+    @_locked
     def extract_mesh(self, weight_threshold: float = 1e-6, colour_by_confidence: bool = False
                      ) -> o3d.geometry.TriangleMesh:
         """Marching-cubes surface (legacy TriangleMesh, metres, world frame); optionally each
@@ -418,6 +439,7 @@ class TsdfMap:
             mesh.vertex_colors = o3d.utility.Vector3dVector(lut[:, 0, ::-1] / 255.0)
         return mesh
 
+    @_locked
     def sample_weight(self, pts_world_n3: np.ndarray) -> np.ndarray:
         """Nearest-voxel weight (0..1) at world points; 0 where no block is allocated."""
         cfg = self.config
@@ -445,6 +467,7 @@ class TsdfMap:
         idx = np.where(found, buf.astype(np.int64) * (res ** 3) + flat, 0)
         return np.where(found, weight.reshape(-1).take(idx), np.float32(0))
 
+    @_locked
     def sample_points(self, n_points: int = 200_000, seed: int = 0) -> o3d.geometry.PointCloud:
         """Points sampled uniformly on the extracted surface (for mesh metrics)."""
         mesh = self.extract_mesh()

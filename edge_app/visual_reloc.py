@@ -545,9 +545,22 @@ class FirstAccepted:
                 continue
             r = call(a)
             last = r if r is not None else last
-            if a.accepted is not None:
-                self.accepted, self.accepted_by = a.accepted, getattr(a, "by", "geometry")
+            self._check(a)
         return last
+
+    def _check(self, a) -> None:
+        if self.accepted is None and a.accepted is not None:
+            self.accepted, self.accepted_by = a.accepted, getattr(a, "by", "geometry")
+            for other in self.aligners:         # what the others still compute is not needed
+                if other is not a and hasattr(other, "cancel"):
+                    other.cancel()
+
+    def finish(self) -> None:
+        """End of the session: each aligner's work in flight is waited for (and may accept)."""
+        for a in self.aligners:
+            if hasattr(a, "finish"):
+                a.finish()
+                self._check(a)
 
     def add_keyframe(self, depth_hw, K_33, session_T_cam):
         """A predicted keyframe's depth, for the aligners that use it."""

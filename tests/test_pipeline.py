@@ -78,6 +78,35 @@ def test_revisit_hints_from_the_first_keyframe_and_saves_back(room, model, tmp_p
         run_session(frames, model, "revisit", "elsewhere", tmp_path / "c", store)
 
 
+def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(room, model, tmp_path):
+    """Geometric relocalisation in the background (`run`'s default): the session's frames run
+    out while the attempt started at its 3rd keyframe is in flight. `finish` waits for it; it
+    accepts (no confirmation asked for here), and the kept keyframes are predicted again with
+    the stored map's hint (`revised`) and fused into the stored map."""
+    from edge_app.relocalise import RelocConfig, Relocaliser, RevisitAligner, alignment_error
+    store = MapStore(tmp_path / "maps")
+    frames = _frames(room)
+    run_session(frames, model, "incremental", "room", tmp_path / "a", store, log=lambda *a: None)
+    stored, _ = store.load("room")
+    aligner = RevisitAligner(Relocaliser(stored, RelocConfig(confirm_keyframes=0)), background=True)
+    pipe = DepthPipeline(model, "revisit", tsdf=stored, aligner=aligner)
+    for f in frames[20:]:
+        pipe.process(f)
+    kept = [k for k, _ in pipe.pending]
+    assert len(kept) == aligner.keyframes_seen == RelocConfig().first_attempt_keyframes
+    assert aligner.in_flight and pipe.map_T_session is None and not pipe.revised
+    fused_before = stored.frames_integrated
+    pipe.finish()
+    assert not aligner.in_flight and aligner.accepted is not None, [a.reason for a in aligner.attempts]
+    assert pipe.aligned_by == "geometry" and not pipe.relocalisation_failed
+    # the revisit shares the map's world; registered from 3 keyframes of predicted depth (seen: 7 cm, 1.3 deg)
+    shift_m, rot_deg = alignment_error(pipe.map_T_session, np.eye(4), np.array([k.world_T_cam[:3, 3] for k in kept]))
+    assert shift_m < 0.2 and rot_deg < 3.0, (shift_m, rot_deg)
+    assert [r.frame_id for r in pipe.revised] == [k.frame_id for k in kept]
+    assert all(r.hint_coverage > 0.5 and k.hint_coverage == 0.0 for r, k in zip(pipe.revised, kept))
+    assert stored.frames_integrated == fused_before + len(kept)
+
+
 def test_revisit_of_another_room_is_refused_and_leaves_the_stored_map(room, model, tmp_path):
     """Relocalising (the default for revisit) a different room against the stored map: no
     alignment is accepted, nothing is fused into or saved over the stored map, no hint is

@@ -191,3 +191,91 @@ def test_alignment_records_accumulate_in_the_map_header(tmp_path, rooms):
     assert recs["s-second"]["accepted"] and np.allclose(recs["s-second"]["map_T_session"], T)
     assert recs["s-third"]["rmse_m"] is None and not recs["s-third"]["accepted"]
     assert recs["s-second"]["time_utc"].endswith("Z")
+
+
+# ---------------------------------------------------------------- background attempts
+def _feed_both(reloc, views, T, kf):
+    """The same keyframes into an in-line and a background RevisitAligner; the background one
+    is waited for after every keyframe, so each result takes effect one keyframe later."""
+    from edge_app.relocalise import RevisitAligner
+    d, K, P = views
+    inline, bg = RevisitAligner(reloc), RevisitAligner(reloc, background=True)
+    returned_in_flight = 0
+    for i in kf:
+        if not inline.done:
+            inline.add_keyframe(d[i], K[i], T @ P[i])
+        if not bg.done:
+            bg.add_keyframe(d[i], K[i], T @ P[i])
+            returned_in_flight += bg.in_flight   # add_keyframe came back before the attempt ended
+            bg.wait()
+        if inline.done and bg.done:
+            break
+    bg.finish()
+    return inline, bg, returned_in_flight
+
+
+def test_background_attempts_find_what_in_line_attempts_find(rooms):
+    """RevisitAligner(background=True) on the synthetic revisit: every attempt and
+    confirmation starts at the same keyframe on the same keyframes as in line and finds the
+    same transform with the same verdict; it takes effect at the next keyframe (when it is
+    done by then), while `add_keyframe` returns with the attempt still running."""
+    d, K, P = rooms["a_revisit"]
+    T = _transforms(1, rooms["up"], seed=3)[0]
+    inline, bg, returned_in_flight = _feed_both(rooms["reloc_a"], (d, K, P), T, keyframe_indices(P))
+    assert inline.accepted is not None and bg.accepted is not None
+    assert [(a.kind, a.keyframes, a.accepted, a.reason) for a in bg.attempts] == \
+        [(a.kind, a.keyframes, a.accepted, a.reason) for a in inline.attempts]
+    for a, b in zip(inline.attempts, bg.attempts):
+        assert np.allclose(a.map_T_session, b.map_T_session, rtol=0, atol=1e-6)   # ICP sums in another thread order
+        assert a.ready_keyframes == a.keyframes and b.ready_keyframes == b.keyframes + 1
+    assert returned_in_flight == len(bg.attempts) >= 2
+    assert bg.accepted.keyframes == inline.accepted.keyframes
+
+
+def test_background_attempt_that_ends_with_the_session_still_counts(rooms):
+    """The session ends while a background attempt runs: `finish` waits for it and lets it
+    take effect (here a refused one on room B's keyframes against room A's map)."""
+    from edge_app.relocalise import RevisitAligner
+    d, K, P = rooms["b"]
+    cfg = rooms["reloc_a"].config
+    bg = RevisitAligner(rooms["reloc_a"], background=True)
+    for i in keyframe_indices(P)[:cfg.first_attempt_keyframes]:
+        bg.add_keyframe(d[i], K[i], P[i])
+    assert bg.in_flight and bg.attempts == []
+    a = bg.finish()
+    assert not bg.in_flight and bg.attempts == [a] and a.keyframes == cfg.first_attempt_keyframes
+    assert not a.accepted and a.reason
+
+
+def test_an_attempt_asked_to_stop_is_refused_before_registration(rooms):
+    """`try_align(stop=...)`: asked before each RANSAC run; once true the attempt ends there,
+    refused with the reason (what `cancel` uses once another aligner has accepted)."""
+    d, K, P = rooms["a_revisit"]
+    pc = session_cloud(d[:6], K[:6], P[:6])
+    a = rooms["reloc_a"].try_align(pc, views=list(zip(d[:6], K[:6], P[:6])), stop=lambda: True)
+    assert not a.accepted and a.reason.startswith("stopped")
+    assert a.fitness == 0.0 and a.visible_agree == -1.0 and a.n_session_points == len(pc.points)  # nothing registered
+    ok = rooms["reloc_a"].try_align(pc, views=list(zip(d[:6], K[:6], P[:6])), stop=lambda: False)
+    assert not ok.reason.startswith("stopped") and ok.fitness > 0
+
+
+def test_first_accepted_stops_the_other_aligners(rooms):
+    """FirstAccepted: once one aligner accepts, the others are cancelled (done, fed nothing
+    more, their work in flight ends at `finish`)."""
+    from edge_app.relocalise import RevisitAligner
+    from edge_app.visual_reloc import FirstAccepted
+    d, K, P = rooms["a_revisit"]
+    T = _transforms(1, rooms["up"], seed=3)[0]
+    inline, bg = RevisitAligner(rooms["reloc_a"]), RevisitAligner(rooms["reloc_a"], background=True)
+    both = FirstAccepted(inline, bg)
+    for i in keyframe_indices(P):
+        both.add_keyframe(d[i], K[i], T @ P[i])
+        if both.done:
+            break
+    assert both.accepted is inline.accepted and both.accepted_by == "geometry"
+    assert bg.done and bg.accepted is None
+    n, seen = len(bg.attempts), bg.keyframes_seen
+    both.add_keyframe(d[-1], K[-1], T @ P[-1])
+    both.finish()
+    assert not bg.in_flight and bg.accepted is None and bg.keyframes_seen == seen
+    assert len(bg.attempts) - n <= 1 and all(a.keyframes <= seen for a in bg.attempts)  # only the one in flight

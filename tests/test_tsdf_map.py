@@ -293,3 +293,24 @@ def test_weight_lookup_table_agrees_with_the_hash_map(room_map, monkeypatch):
     via_hash = m2.sample_weight(pts)
     assert (via_table[-5000:] > 0).mean() > 0.9 and (via_table[:20000] == 0).mean() > 0.3
     np.testing.assert_array_equal(via_table, via_hash)
+
+
+def test_fusing_and_rendering_wait_for_the_maps_lock():
+    """A map may be shared between threads (a revisit's background relocalisation renders the
+    stored map while the pipeline fuses into it): integrate and render hold the map's lock, so
+    while another thread holds it they wait, and they finish once it is released."""
+    import threading
+    m = TsdfMap(TsdfConfig(voxel_size_m=0.04))
+    T = pose(0)
+    m.integrate(room_depth(T), K, T)
+    done = {"render": threading.Event(), "integrate": threading.Event()}
+    calls = {"render": lambda: m.render(K, T, (W, H)), "integrate": lambda: m.integrate(room_depth(T), K, T)}
+    for name, call in calls.items():
+        with m._lock:
+            th = threading.Thread(target=lambda: (call(), done[name].set()))
+            th.start()
+            th.join(0.5)
+            assert not done[name].is_set(), f"{name} ran while another thread held the map's lock"
+        th.join(30)
+        assert done[name].is_set()
+    assert m.frames_integrated == 2
