@@ -52,13 +52,15 @@ def plane_frames(n: int = 8, size_wh=(64, 48), step_m: float = 0.05):
     return frames
 
 
-def render_room(tmp_path_factory, seed: int, frames: int = 40):
+def render_room(tmp_path_factory, seed: int, frames: int = 40, textures_dir=None):
     """A room from the scene generator at the edge model's input size, as an own-format sequence;
-    pick a seed outside the training (1000-1159) and validation (9000-9007) seeds."""
+    pick a seed outside the training (1000-1159) and validation (9000-9007) seeds. `textures_dir`:
+    None = the generator's default (../shared/data's textures where present, else procedural)."""
     from edge_app.datasets import OwnSequence
     from sim.scene import generate_scene
     d = tmp_path_factory.mktemp("room") / "seq"
-    generate_scene(d, seed=seed, frames=frames, size_wh=(256, 192), fps=10, progress=False)
+    generate_scene(d, seed=seed, frames=frames, size_wh=(256, 192), fps=10, progress=False,
+                   textures_dir=textures_dir)
     return OwnSequence(d)
 
 

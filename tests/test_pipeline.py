@@ -78,17 +78,24 @@ def test_revisit_hints_from_the_first_keyframe_and_saves_back(room, model, tmp_p
         run_session(frames, model, "revisit", "elsewhere", tmp_path / "c", store)
 
 
-def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(room, model, tmp_path):
+def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(model, tmp_path, tmp_path_factory):
     """Geometric relocalisation in the background (`run`'s default): the session's frames run
     out while the attempt started at its 3rd keyframe is in flight. `finish` waits for it; it
-    accepts (no confirmation asked for here), and the kept keyframes are predicted again with
-    the stored map's hint (`revised`) and fused into the stored map."""
+    accepts, and the kept keyframes are predicted again with the stored map's hint (`revised`)
+    and fused into the stored map. What is tested is that flow, not the acceptance thresholds
+    (`bench_reloc` measures those): no confirmation is asked for, and the RMSE and agreement
+    limits are loosened for predicted depth (this room: 1.64 cm, 0.81 against 1.5 cm, 0.85).
+    Procedural textures, so that the room is the same with and without ../shared/data."""
     from edge_app.relocalise import RelocConfig, Relocaliser, RevisitAligner, alignment_error
+    empty = tmp_path / "no_textures"
+    empty.mkdir()
+    room = render_room(tmp_path_factory, 31337, textures_dir=empty)
     store = MapStore(tmp_path / "maps")
     frames = _frames(room)
     run_session(frames, model, "incremental", "room", tmp_path / "a", store, log=lambda *a: None)
     stored, _ = store.load("room")
-    aligner = RevisitAligner(Relocaliser(stored, RelocConfig(confirm_keyframes=0)), background=True)
+    cfg = RelocConfig(confirm_keyframes=0, max_rmse_m=0.025, min_visible_agree=0.7)
+    aligner = RevisitAligner(Relocaliser(stored, cfg), background=True)
     pipe = DepthPipeline(model, "revisit", tsdf=stored, aligner=aligner)
     for f in frames[20:]:
         pipe.process(f)
@@ -99,7 +106,7 @@ def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(room
     pipe.finish()
     assert not aligner.in_flight and aligner.accepted is not None, [a.reason for a in aligner.attempts]
     assert pipe.aligned_by == "geometry" and not pipe.relocalisation_failed
-    # the revisit shares the map's world; registered from 3 keyframes of predicted depth (seen: 7 cm, 1.3 deg)
+    # the revisit shares the map's world; registered from 3 keyframes of predicted depth (seen: 7.7 cm, 2.2 deg)
     shift_m, rot_deg = alignment_error(pipe.map_T_session, np.eye(4), np.array([k.world_T_cam[:3, 3] for k in kept]))
     assert shift_m < 0.2 and rot_deg < 3.0, (shift_m, rot_deg)
     assert [r.frame_id for r in pipe.revised] == [k.frame_id for k in kept]
