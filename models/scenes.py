@@ -35,6 +35,9 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="256x192", help="image size WxH (the model's input size)")
     ap.add_argument("--fps", type=float, default=10.0, help="frame rate of the camera path")
     ap.add_argument("--workers", type=int, default=1, help="rendering processes")
+    ap.add_argument("--raycaster", default="open3d", choices=("open3d", "torch", "torch-cuda"),
+                    help="ray caster of the renderer: Open3D's, or sim.torch_raycast's (a GPU machine without "
+                         "Open3D: torch-cuda)")
     ap.add_argument("--look-around", type=float, default=0.0,
                     help="probability that a training path's leg turns from almost the same spot (0-1)")
     a = ap.parse_args(argv)
@@ -44,8 +47,9 @@ def main(argv=None) -> int:
     train = range(TRAIN_SEED0, TRAIN_SEED0 + a.train)
     val = range(VAL_SEED0, VAL_SEED0 + a.val)
     try:
-        render_scenes(a.root, train, a.frames, (w, h), a.fps, a.workers, look_around=a.look_around)
-        render_scenes(a.root, val, a.val_frames, (w, h), a.fps, a.workers)
+        render_scenes(a.root, train, a.frames, (w, h), a.fps, a.workers, look_around=a.look_around,
+                      raycaster=a.raycaster)
+        render_scenes(a.root, val, a.val_frames, (w, h), a.fps, a.workers, raycaster=a.raycaster)
     except ValueError as e:
         ap.error(str(e))
     (Path(a.root) / "splits.json").write_text(json.dumps({"train": list(train), "val": list(val),

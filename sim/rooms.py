@@ -28,15 +28,15 @@ def scene_settings(seed: int) -> dict:
 def _render_one(job) -> dict:
     from sim.scene import generate_scene
 
-    out, seed, frames, size_wh, fps, look_around = job
+    out, seed, frames, size_wh, fps, look_around, raycaster = job
     if out.exists():
         shutil.rmtree(out)                        # an interrupted render: start it again
     return generate_scene(out, seed=seed, frames=frames, size_wh=size_wh, fps=fps, progress=False,
-                          look_around=look_around, **scene_settings(seed))
+                          look_around=look_around, raycaster=raycaster, **scene_settings(seed))
 
 
 def render_scenes(root, seeds, frames: int, size_wh=(256, 192), fps: float = 10.0, workers: int = 1,
-                  log=print, look_around: float = 0.0) -> list[Path]:
+                  log=print, look_around: float = 0.0, raycaster: str = "open3d") -> list[Path]:
     """Render every seed not yet complete under `root` (in `workers` processes); returns the
     scene folders in seed order. A scene is complete once its `scene.json` exists (the
     generator writes it last). A complete scene rendered with another `look_around` raises
@@ -51,7 +51,7 @@ def render_scenes(root, seeds, frames: int, size_wh=(256, 192), fps: float = 10.
             if have != look_around:
                 raise ValueError(f"{info.parent}: rendered with look_around={have:g}, asked for "
                                  f"{look_around:g}; use another --root")
-    todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps, look_around) for s in seeds
+    todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps, look_around, raycaster) for s in seeds
             if not (scene_dir(root, s) / "scene.json").is_file()]
     t0 = time.perf_counter()
     if workers > 1:

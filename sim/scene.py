@@ -860,9 +860,7 @@ class _Renderer:
     """Ray-casting renderer of one scene at one image size. Not thread-safe."""
 
     def __init__(self, layout: _Layout, size_wh: tuple[int, int], K_33: np.ndarray,
-                 rng: np.random.Generator, noise: bool):
-        import open3d as o3d
-        self.o3d = o3d
+                 rng: np.random.Generator, noise: bool, raycaster: str = "open3d"):
         self.layout = layout
         self.w, self.h = size_wh
         self.K = K_33
@@ -871,8 +869,8 @@ class _Renderer:
         self.tris, self.tri_mat, self.tri_obj = tris, mat, obj
         verts = tris.reshape(-1, 3).astype(np.float32)
         idx = np.arange(len(verts), dtype=np.uint32).reshape(-1, 3)
-        self.scene = o3d.t.geometry.RaycastingScene(nthreads=0)
-        self.scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(idx))
+        self.scene = _raycasting_scene(raycaster)
+        self.scene.add_triangles(verts, idx)
         self.irr = self._bake(tris, nrm, mat)                                # (T,3) per corner
         self.atlas, self.level_base, mean_rgb = _build_atlas(layout.materials)
         for m, c in zip(layout.materials, mean_rgb):
@@ -897,9 +895,8 @@ class _Renderer:
         self.xs, self.ys = _ray_grid(K_33, size_wh)
         u, v = np.meshgrid(self.xs.astype(np.float64), self.ys.astype(np.float64))
         self.inv_dnorm = (1.0 / np.sqrt(u * u + v * v + 1.0)).astype(np.float32)
-        # the ray buffer is filled in place; the Open3D tensor shares its memory
+        # the ray buffer is filled in place (Open3D's tensor shares its memory)
         self.rays = np.zeros((self.h, self.w, 6), np.float32)
-        self.rays_t = o3d.core.Tensor.from_numpy(self.rays)
         self._buf: dict[str, np.ndarray] = {}
         # camera model
         self.noise = noise
@@ -928,7 +925,6 @@ class _Renderer:
     def _bake(self, tris, nrm, mat) -> np.ndarray:
         """Irradiance (scalar, linear) at every triangle corner: ambient x AO + shadowed point
         lights + an unshadowed fill light; emissive materials get their constant."""
-        o3d = self.o3d
         L = self.layout
         P = tris.reshape(-1, 3)
         N = nrm.reshape(-1, 3)
@@ -956,7 +952,7 @@ class _Renderer:
         for j in range(k):
             d = local[j, 0] * t1 + local[j, 1] * t2 + local[j, 2] * n
             rays = np.concatenate([origin, d], 1).astype(np.float32)
-            th = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            th = self.scene.cast_rays(rays)["t_hit"]
             ao += np.clip(th / ao_r, 0, 1)
         ao /= k
         E = L.ambient * (0.25 + 0.75 * ao)
@@ -967,7 +963,7 @@ class _Renderer:
             dirn = dv / dist[:, None]
             cos = np.einsum("ij,ij->i", n, dirn)
             rays = np.concatenate([origin, dirn], 1).astype(np.float32)
-            th = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            th = self.scene.cast_rays(rays)["t_hit"]
             vis = (th >= dist - 2e-3).astype(np.float64)
             E += light["intensity"] * np.clip(cos, 0, None) * vis / (dist ** 2 + 0.3)
         fd = -np.asarray(L.fill["direction"])
@@ -987,15 +983,15 @@ class _Renderer:
         return b
 
     def cast(self, world_T_cam: np.ndarray) -> dict:
-        """Open3D ray cast of the full image at a pose (rays with camera-frame z = 1, so
-        t_hit is z-depth). Returns numpy views: t_hit (N,), pid (N,) uint32, bary (N,2),
-        normals (N,3), and the pose."""
+        """Ray cast of the full image at a pose (rays with camera-frame z = 1, so t_hit is
+        z-depth). Returns numpy views: t_hit (N,), pid (N,) uint32, bary (N,2), normals
+        (N,3), and the pose."""
         scratch = [self._b(f"ray{c}", (self.h, self.w), np.float32) for c in range(6)]
         _fill_rays(self.rays, world_T_cam, self.xs, self.ys, scratch)
-        ans = self.scene.cast_rays(self.rays_t)
-        return {"t_hit": ans["t_hit"].numpy().reshape(-1), "pid": ans["primitive_ids"].numpy().reshape(-1),
-                "bary": ans["primitive_uvs"].numpy().reshape(-1, 2),
-                "normals": ans["primitive_normals"].numpy().reshape(-1, 3), "pose": world_T_cam}
+        ans = self.scene.cast_rays(self.rays)
+        return {"t_hit": ans["t_hit"].reshape(-1), "pid": ans["primitive_ids"].reshape(-1),
+                "bary": ans["primitive_uvs"].reshape(-1, 2),
+                "normals": ans["primitive_normals"].reshape(-1, 3), "pose": world_T_cam}
 
     def render(self, world_T_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """RGB uint8 (H,W,3) and z-depth float32 metres (H,W; 0 = no hit) at a pose
@@ -1119,19 +1115,51 @@ class _Renderer:
         rays = np.empty((len(poses), len(d), 6), np.float32)
         rays[:, :, :3] = poses[:, None, :3, 3]
         rays[:, :, 3:] = np.einsum("pij,nj->pni", poses[:, :3, :3], d)
-        ans = self.scene.cast_rays(self.o3d.core.Tensor(rays))
-        th = ans["t_hit"].numpy()
+        ans = self.scene.cast_rays(rays)
+        th = ans["t_hit"]
         hit = np.isfinite(th)
         depth = np.where(hit, th, 0.0).reshape(len(poses), h, w)
         if not objects:
             return depth
-        pid = ans["primitive_ids"].numpy().astype(np.int64)
+        pid = ans["primitive_ids"].astype(np.int64)
         obj = np.where(hit, self.tri_obj[np.where(hit, pid, 0)], -1).reshape(len(poses), h, w)
         return depth, obj
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
-        q = self.o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
-        return self.scene.compute_distance(q).numpy()
+        return self.scene.compute_distance(np.asarray(points, np.float32).reshape(-1, 3))
+
+
+class _Open3dRaycaster:
+    """Open3D's RaycastingScene (Embree, the default) with numpy in and out, the interface of
+    `sim.torch_raycast.TorchRaycastingScene`; zero-copy both ways."""
+
+    def __init__(self):
+        import open3d as o3d
+        self.o3d = o3d
+        self.scene = o3d.t.geometry.RaycastingScene(nthreads=0)
+
+    def add_triangles(self, vertices_v3: np.ndarray, triangles_t3: np.ndarray) -> None:
+        self.scene.add_triangles(self.o3d.core.Tensor(vertices_v3), self.o3d.core.Tensor(triangles_t3))
+
+    def cast_rays(self, rays: np.ndarray) -> dict:
+        ans = self.scene.cast_rays(self.o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, np.float32)))
+        return {k: ans[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_uvs", "primitive_normals")}
+
+    def compute_distance(self, points_n3: np.ndarray) -> np.ndarray:
+        return self.scene.compute_distance(self.o3d.core.Tensor(np.ascontiguousarray(points_n3, np.float32))).numpy()
+
+
+RAYCASTERS = ("open3d", "torch", "torch-cuda")
+
+
+def _raycasting_scene(raycaster: str):
+    """"open3d" (default), "torch" (CPU) or "torch-cuda": see `sim.torch_raycast` for why."""
+    if raycaster == "open3d":
+        return _Open3dRaycaster()
+    if raycaster in ("torch", "torch-cuda"):
+        from .torch_raycast import TorchRaycastingScene
+        return TorchRaycastingScene("cuda" if raycaster == "torch-cuda" else "cpu")
+    raise ValueError(f"raycaster must be one of {RAYCASTERS}, got {raycaster!r}")
 
 
 def _fill_rays(rays_hw6: np.ndarray, world_T_cam: np.ndarray, xs: np.ndarray, ys: np.ndarray,
@@ -1527,7 +1555,8 @@ def _pose(p: np.ndarray, forward: np.ndarray) -> np.ndarray:
 
 def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), textures_dir=None,
                    speed: float = 1.0, fps: float = 30.0, noise: bool = True, progress: bool = True,
-                   overwrite: bool = False, path_variant: int = 0, look_around: float = 0.0) -> dict:
+                   overwrite: bool = False, path_variant: int = 0, look_around: float = 0.0,
+                   raycaster: str = "open3d") -> dict:
     """Render one procedural room along a handheld-like camera path into `out_dir` (own
     sequence format: rgb/*.jpg quality 95, depth/*.png uint16 mm, frames.jsonl with K and
     world_T_cam), plus `mesh.ply` (the reference mesh, world frame, metres) and `scene.json`
@@ -1542,7 +1571,9 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     path_variant: 0 = the seed's own camera path; another int = a different path through the
     same room (same layout, textures and lights), e.g. a revisit. look_around: probability
     (0-1) that a leg of the path turns to a new view from almost the same spot (rotation with
-    little translation) instead of moving 0.3-1.3 m; 0 = the generator 1.0 path.
+    little translation) instead of moving 0.3-1.3 m; 0 = the generator 1.0 path. raycaster:
+    "open3d" (Embree), or "torch" / "torch-cuda" (`sim.torch_raycast`, for machines without
+    Open3D: the same images up to float rounding, `tests/test_torch_raycast.py`).
 
     Returns stats: frames, seconds (wall time, all included), fps_rendered (frames / seconds,
     end to end), render_fps (the frame loop only: render + write), setup_seconds, room_size_m
@@ -1570,6 +1601,8 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         raise ValueError(f"fps must be a positive number, got {fps!r}")
     if not (isinstance(look_around, (int, float)) and 0 <= look_around <= 1):
         raise ValueError(f"look_around must be a probability in [0, 1], got {look_around!r}")
+    if raycaster not in RAYCASTERS:
+        raise ValueError(f"raycaster must be one of {RAYCASTERS}, got {raycaster!r}")
     try:
         seed = int(seed)
     except (TypeError, ValueError):
@@ -1590,7 +1623,8 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         layout = _build_layout(np.random.default_rng([seed, 0]), lib)
         K = default_K((w, h))
         renderer = _Renderer(layout, (w, h), K, np.random.default_rng([seed, 2] if not path_variant
-                                                                      else [seed, 2, int(path_variant)]), noise)
+                                                                      else [seed, 2, int(path_variant)]), noise,
+                             raycaster)
         path_rng = np.random.default_rng([seed, 1] if not path_variant else [seed, 1, int(path_variant)])
         look_rng = np.random.default_rng([seed, 3] if not path_variant else [seed, 3, int(path_variant)])
         planner = _PathPlanner(layout, renderer, path_rng, float(fps), float(speed), float(look_around), look_rng)
@@ -1600,7 +1634,7 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         med = np.median(low.reshape(len(poses), -1), axis=1)
         in_range = float(np.mean((med >= VIEW_DEPTH_RANGE_M[0]) & (med <= VIEW_DEPTH_RANGE_M[1])))
         _write_scene_files(out, layout, renderer, seed, (w, h), K, fps, speed, look_around, noise, lib, tdir,
-                           revisits, clearance, med)
+                           revisits, clearance, med, raycaster)
         t_setup = time.perf_counter() - t_start
 
         if progress:
@@ -1656,21 +1690,49 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     return stats
 
 
-def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, size_wh, K, fps, speed, look_around,
-                       noise, lib, tdir, revisits, clearance, med) -> None:
-    import open3d as o3d
-    tris = renderer.tris
-    mesh = o3d.geometry.TriangleMesh()
-    mesh.vertices = o3d.utility.Vector3dVector(tris.reshape(-1, 3))
-    mesh.triangles = o3d.utility.Vector3iVector(np.arange(len(tris) * 3, dtype=np.int32).reshape(-1, 3))
-    cols = np.array([m.mean_rgb for m in layout.materials])[renderer.tri_mat]
-    mesh.vertex_colors = o3d.utility.Vector3dVector(np.repeat(cols, 3, axis=0))
-    mesh.remove_duplicated_vertices()
-    mesh.compute_vertex_normals()
+def _write_mesh(out: Path, tris_t33: np.ndarray, colours_t3: np.ndarray) -> None:
+    """The reference mesh `mesh.ply` (world frame, metres, per-vertex colours): with Open3D,
+    shared vertices merged and normals added; without it (a machine with torch only, see
+    `sim.torch_raycast`), the triangle soup as binary PLY written here."""
     tmp = out / ".mesh.tmp.ply"
-    if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
-        raise OSError(f"{out / 'mesh.ply'}: writing the reference mesh failed")
+    try:
+        import open3d as o3d
+    except ImportError:
+        o3d = None
+    if o3d is not None:
+        mesh = o3d.geometry.TriangleMesh()
+        mesh.vertices = o3d.utility.Vector3dVector(tris_t33.reshape(-1, 3))
+        mesh.triangles = o3d.utility.Vector3iVector(np.arange(len(tris_t33) * 3, dtype=np.int32).reshape(-1, 3))
+        mesh.vertex_colors = o3d.utility.Vector3dVector(np.repeat(colours_t3, 3, axis=0))
+        mesh.remove_duplicated_vertices()
+        mesh.compute_vertex_normals()
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
+            raise OSError(f"{out / 'mesh.ply'}: writing the reference mesh failed")
+    else:
+        n = len(tris_t33)
+        vert = np.zeros(3 * n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                      ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+        xyz = tris_t33.reshape(-1, 3)
+        vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        rgb = np.clip(np.rint(np.repeat(colours_t3, 3, axis=0) * 255), 0, 255).astype(np.uint8)
+        vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        face = np.zeros(n, dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        face["n"] = 3
+        face["i"] = np.arange(3 * n, dtype=np.int32).reshape(-1, 3)
+        head = ("ply\nformat binary_little_endian 1.0\n"
+                f"element vertex {3 * n}\nproperty float x\nproperty float y\nproperty float z\n"
+                "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+                f"element face {n}\nproperty list uchar int vertex_indices\nend_header\n")
+        with open(tmp, "wb") as f:
+            f.write(head.encode("ascii"))
+            f.write(vert.tobytes())
+            f.write(face.tobytes())
     os.replace(tmp, out / "mesh.ply")
+
+
+def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, size_wh, K, fps, speed, look_around,
+                       noise, lib, tdir, revisits, clearance, med, raycaster="open3d") -> None:
+    _write_mesh(out, renderer.tris, np.array([m.mean_rgb for m in layout.materials])[renderer.tri_mat])
     info = {
         "generator": GENERATOR,
         "version": GENERATOR_VERSION,
@@ -1694,6 +1756,7 @@ def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, si
         "ambient": round(layout.ambient, 4),
         "fill_light": _jsonable(layout.fill),
         "n_triangles": renderer.n_tris,
+        "raycaster": raycaster,
         "revisits": revisits,
         "path": {"min_clearance_m": round(float(clearance.min()), 4),
                  "median_depth_m": round(float(np.median(med)), 4)},
