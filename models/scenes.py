@@ -35,6 +35,8 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="256x192", help="image size WxH (the model's input size)")
     ap.add_argument("--fps", type=float, default=10.0, help="frame rate of the camera path")
     ap.add_argument("--workers", type=int, default=1, help="rendering processes")
+    ap.add_argument("--textures", default=None,
+                    help="texture folder (default: ../shared/data/textures/permissive, else procedural)")
     ap.add_argument("--raycaster", default="open3d", choices=("open3d", "torch", "torch-cuda"),
                     help="ray caster of the renderer: Open3D's, or sim.torch_raycast's (a GPU machine without "
                          "Open3D: torch-cuda)")
@@ -48,8 +50,9 @@ def main(argv=None) -> int:
     val = range(VAL_SEED0, VAL_SEED0 + a.val)
     try:
         render_scenes(a.root, train, a.frames, (w, h), a.fps, a.workers, look_around=a.look_around,
-                      raycaster=a.raycaster)
-        render_scenes(a.root, val, a.val_frames, (w, h), a.fps, a.workers, raycaster=a.raycaster)
+                      raycaster=a.raycaster, textures_dir=a.textures)
+        render_scenes(a.root, val, a.val_frames, (w, h), a.fps, a.workers, raycaster=a.raycaster,
+                      textures_dir=a.textures)
     except ValueError as e:
         ap.error(str(e))
     (Path(a.root) / "splits.json").write_text(json.dumps({"train": list(train), "val": list(val),

@@ -33,6 +33,7 @@ import math
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -115,11 +116,12 @@ def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=Non
 
 
 def load_split(root: Path, split: str, image_wh, log=print) -> list:
+    """The split's rooms in memory, in seed order; read by several threads (image decoding
+    releases the GIL: 160 rooms are minutes of a borrowed GPU's time read one by one)."""
     meta = json.loads((root / "splits.json").read_text())
-    seqs = []
     t0 = time.perf_counter()
-    for seed in meta[split]:
-        seqs.append(load_sequence(root / f"scene_{seed:05d}", image_wh))
+    with ThreadPoolExecutor(max(1, min(8, os.cpu_count() or 1))) as pool:
+        seqs = list(pool.map(lambda seed: load_sequence(root / f"scene_{seed:05d}", image_wh), meta[split]))
     log(f"{split}: {len(seqs)} scenes, {sum(len(s) for s in seqs)} frames loaded in {time.perf_counter() - t0:.0f} s")
     return seqs
 
@@ -143,6 +145,20 @@ def _pair(text, flag: str, want: str, ok) -> tuple[float, float] | None:
     if len(v) != 2 or not ok(*v):
         raise SystemExit(f"{flag}: want {want}, got {text!r}")
     return v
+
+
+def _epoch_batches(train, seed: int, epoch: int, pos: int, batch: int, workers: int, pin: bool):
+    """The epoch's batches (collated samples) from sample position `pos` on, in the order that
+    `seed` and `epoch` fix. With `workers` > 0 a torch DataLoader assembles them in that many
+    processes (forked: they share the loaded frames) with the same samples as in line, since each
+    sample's augmentation depends only on (seed, epoch, index)."""
+    order = np.random.default_rng([seed, epoch]).permutation(len(train))
+    groups = [order[s:s + batch].tolist() for s in range(pos, len(order) - batch + 1, batch)]
+    if workers <= 0:
+        return (torch.utils.data.default_collate([train[i] for i in g]) for g in groups)
+    return iter(torch.utils.data.DataLoader(train, batch_sampler=groups, num_workers=workers,
+                                            collate_fn=torch.utils.data.default_collate, pin_memory=pin,
+                                            prefetch_factor=4, multiprocessing_context="fork"))
 
 
 def main(argv=None) -> int:
@@ -200,6 +216,9 @@ def main(argv=None) -> int:
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--ckpt-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
+    ap.add_argument("--loader-workers", type=int, default=0,
+                    help="processes that assemble the training batches ahead of the optimiser (0: in line; "
+                         "a GPU needs several, see models/device_train.sh); the batches are the same")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
@@ -371,6 +390,7 @@ def main(argv=None) -> int:
     checkpoint.t = time.perf_counter()
 
     train_mode()
+    batches = None                                      # this epoch's batches from state["pos"] on
     while state["step"] < a.steps and hints_ready:
         if time.perf_counter() > deadline:
             log(f"time limit of {a.hours} h reached")
@@ -381,16 +401,20 @@ def main(argv=None) -> int:
             state["hints"] = state["step"]
             checkpoint(" (hints refreshed)" if stale else " (hint stage starts)")
             hints_ready = attach_hints()
+            batches = None                              # the samples change: a new loader
             if not hints_ready:
                 break
-        train.epoch = state["epoch"]
-        order = np.random.default_rng([a.seed, state["epoch"]]).permutation(len(train))
-        if state["pos"] + a.batch > len(order):
+        if batches is None:
+            train.epoch = state["epoch"]
+            batches = _epoch_batches(train, a.seed, state["epoch"], state["pos"], a.batch, a.loader_workers,
+                                     dev.type == "cuda")
+        b = next(batches, None)
+        if b is None:
             state["epoch"] += 1
             state["pos"] = 0
+            batches = None
             continue
-        idx = order[state["pos"]:state["pos"] + a.batch]
-        b = _batch_to(torch.utils.data.default_collate([train[int(i)] for i in idx]), dev)
+        b = _batch_to(b, dev)
         outs = forward(net, b)
         loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"], b["world_T_src"])
         if hint_only:

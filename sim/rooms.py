@@ -28,19 +28,22 @@ def scene_settings(seed: int) -> dict:
 def _render_one(job) -> dict:
     from sim.scene import generate_scene
 
-    out, seed, frames, size_wh, fps, look_around, raycaster = job
+    out, seed, frames, size_wh, fps, look_around, raycaster, textures_dir = job
     if out.exists():
         shutil.rmtree(out)                        # an interrupted render: start it again
     return generate_scene(out, seed=seed, frames=frames, size_wh=size_wh, fps=fps, progress=False,
-                          look_around=look_around, raycaster=raycaster, **scene_settings(seed))
+                          look_around=look_around, raycaster=raycaster, textures_dir=textures_dir,
+                          **scene_settings(seed))
 
 
 def render_scenes(root, seeds, frames: int, size_wh=(256, 192), fps: float = 10.0, workers: int = 1,
-                  log=print, look_around: float = 0.0, raycaster: str = "open3d") -> list[Path]:
+                  log=print, look_around: float = 0.0, raycaster: str = "open3d",
+                  textures_dir=None) -> list[Path]:
     """Render every seed not yet complete under `root` (in `workers` processes); returns the
     scene folders in seed order. A scene is complete once its `scene.json` exists (the
     generator writes it last). A complete scene rendered with another `look_around` raises
-    ValueError (naming it) rather than mixing two kinds of path in one set."""
+    ValueError (naming it) rather than mixing two kinds of path in one set. `raycaster` and
+    `textures_dir`: as `sim.scene.generate_scene`."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     seeds = list(seeds)
@@ -51,8 +54,8 @@ def render_scenes(root, seeds, frames: int, size_wh=(256, 192), fps: float = 10.
             if have != look_around:
                 raise ValueError(f"{info.parent}: rendered with look_around={have:g}, asked for "
                                  f"{look_around:g}; use another --root")
-    todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps, look_around, raycaster) for s in seeds
-            if not (scene_dir(root, s) / "scene.json").is_file()]
+    todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps, look_around, raycaster, textures_dir)
+            for s in seeds if not (scene_dir(root, s) / "scene.json").is_file()]
     t0 = time.perf_counter()
     if workers > 1:
         from multiprocessing import get_context

@@ -379,3 +379,25 @@ def test_requantise_rewrites_the_int8_graphs_from_the_fp32_ones(synth_root, tmp_
     assert sum(v == "DequantizeLinear" for v in weight_from.values()) > 10            # the rest is int8
     with pytest.raises(ValueError, match="splits.json"):
         requantise(out, tmp_path, log=lambda *a: None)
+
+
+def test_loader_workers_assemble_the_same_batches_and_train_the_same_weights(synth_root, tmp_path):
+    """`--loader-workers N` (for a GPU, whose optimiser step outruns one process assembling
+    batches): the same batches in the same order from any position in the epoch, so a run with
+    workers ends at the same weights as one without."""
+    from models.train import _epoch_batches, main
+    seqs = [load_sequence(synth_root / f"scene_{s:05d}") for s in (1000, 1001)]
+    ds = TrainSet(seqs, 4, augment=True, seed=4)
+    ds.epoch = 3
+    inline = list(_epoch_batches(ds, 0, 3, 2, 2, 0, False))
+    workers = list(_epoch_batches(ds, 0, 3, 2, 2, 2, False))
+    assert len(inline) == len(workers) == (len(ds) - 2) // 2 > 2
+    for a, b in zip(inline, workers):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    nets = []
+    for w in (0, 2):
+        out = tmp_path / f"run{w}"
+        assert main(["--data", str(synth_root), "--out", str(out), "--batch", "2", "--steps", "2",
+                     "--hint-from", "100", "--val-every", "100", "--threads", "2", "--loader-workers", str(w)]) == 0
+        nets.append(torch.load(out / "last.pt", weights_only=False)["net"])
+    assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
