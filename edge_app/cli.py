@@ -600,7 +600,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--align-in-line", action="store_true",
                    help="revisit: run the geometric relocalisation attempts in the pipeline's thread, so each "
                         "lands at the keyframe that started it (reproducible replays; each attempt stalls the "
-                        "session for its 5-20 s); default: in the background, taking effect when done")
+                        "session, 13-15 s in the 7-Scenes revisit); default: in the background, taking "
+                        "effect when done")
     p.add_argument("--no-landmarks", action="store_true",
                    help="do not triangulate image features into the location's landmarks (13-21 ms per keyframe "
                         "in line, bench pipeline on 7-Scenes, made in the background after each keyframe's "

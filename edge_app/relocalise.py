@@ -483,8 +483,8 @@ class RevisitAligner(AlignerProgress):
     `background=True`: attempts and confirmations run in a worker thread on a snapshot of
     the keyframes, and `add_keyframe` returns at once; a finished one takes effect at the
     next `add_keyframe` (its `ready_keyframes`), and `finish` waits for the one in flight.
-    Why: one attempt takes 5-20 s on 2 cores (RANSAC and ICP, which release the GIL), and a
-    live session must go on predicting meanwhile. What it finds is the same as in line; only
+    Why: one attempt took 8.8-14.7 s on 2 cores in the 7-Scenes revisit (README; RANSAC and
+    ICP, which release the GIL), and a live session must go on predicting meanwhile. What it finds is the same as in line; only
     the keyframe at which it lands depends on the machine's speed. False (in line): every
     result lands at the keyframe that started it (reproducible replays and tests)."""
 

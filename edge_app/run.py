@@ -100,8 +100,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     into landmarks stored next to the map (`edge_app.visual_reloc`); a revisit is then
     relocalised from them as well as from geometry, whichever accepts first.
     `align_in_line`: run the geometric alignment attempts in the pipeline's thread, so that each
-    lands at the keyframe that started it (reproducible replays; a live session stalls for the
-    5-20 s an attempt takes). Default: in a background thread, taking effect when done.
+    lands at the keyframe that started it (reproducible replays; a live session stalls while an
+    attempt runs, 13-15 s each in the 7-Scenes revisit). Default: in a background thread, taking effect when done.
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
