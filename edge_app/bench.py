@@ -175,9 +175,10 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
         variants.append(("edge-int8-lm-after", model_dir, "int8", False, False))
     if paper_dir is not None:
         variants.append(("paper-fp32", paper_dir, "fp32", True, False))
-    ts = np.array([f.timestamp_s for f in frames])
-    if realtime and (len(frames) < 2 or not np.all(np.isfinite(ts)) or np.any(np.diff(ts) < 0)):
-        raise ValueError(f"{seq.path}: --realtime needs finite, ordered frame timestamps")
+    if realtime:
+        ts = np.array([f.timestamp_s for f in frames])
+        if len(frames) < 2 or not np.all(np.isfinite(ts)) or np.any(np.diff(ts) < 0):
+            raise ValueError(f"{seq.path}: --realtime needs finite, ordered frame timestamps")
     out = {"machine": machine_info(), "dataset": str(seq.path), "frames": len(frames), "repeats": repeats,
            "threads": threads, "realtime": realtime,
            "decode_per_frame": _stats_ms(t_dec), "variants": {}}
@@ -208,7 +209,7 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     out["int8_over_int8_spinning"] = round(v["edge-int8"]["per_keyframe_ms"] / v["edge-int8-spinning"]["per_keyframe_ms"], 3)
     if "edge-int8-lm-after" in v:
         out["landmarks_background_over_inline"] = round(v["edge-int8"]["per_keyframe_ms"]
-                                                   / v["edge-int8-lm-after"]["per_keyframe_ms"], 3)
+                                                        / v["edge-int8-lm-after"]["per_keyframe_ms"], 3)
     if "paper-fp32" in v:
         out["edge_int8_over_paper_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["paper-fp32"]["per_keyframe_ms"], 4)
     return out

@@ -101,7 +101,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     relocalised from them as well as from geometry, whichever accepts first.
     `align_in_line`: run the geometric alignment attempts in the pipeline's thread, so that each
     lands at the keyframe that started it (reproducible replays; a live session stalls while an
-    attempt runs, 13-15 s each in the 7-Scenes revisit). Default: in a background thread, taking effect when done.
+    attempt runs, 13-15 s each in the 7-Scenes revisit). Default: in a background thread, taking
+    effect when done.
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
@@ -195,6 +196,20 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
         pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
                              stored_markers=stored_markers if relocalise else None, landmarks=builder)
         reloc_wall_s = None
+
+        def drain(at_end: bool = False) -> None:
+            """Write the keyframes predicted again once the revisit was aligned (at the end: by
+            an attempt that ended with the session), and log the alignment once; a relocalisation
+            that failed at the end is reported below instead."""
+            nonlocal reloc_wall_s
+            for r in pipe.revised:
+                outputs.add(r)
+            pipe.revised.clear()
+            if (aligner is not None and reloc_wall_s is None and pipe.map_T_session is not None
+                    and not (at_end and pipe.relocalisation_failed)):
+                reloc_wall_s = time.perf_counter() - t_start
+                log(_reloc_line(pipe, reloc_wall_s))
+
         t_save = time.perf_counter()
         extra = {}
         try:
@@ -202,12 +217,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 if n % 100 == 0:
                     rss.append((n, round(rss_mb(), 1), pipe.tsdf.num_blocks))
                 kf = pipe.process(f)
-                for r in pipe.revised:          # keyframes predicted again once the revisit was aligned
-                    outputs.add(r)
-                pipe.revised.clear()
-                if aligner is not None and reloc_wall_s is None and pipe.map_T_session is not None:
-                    reloc_wall_s = time.perf_counter() - t_start
-                    log(_reloc_line(pipe, reloc_wall_s))
+                drain()
                 if kf is None:
                     continue
                 outputs.add(kf)
@@ -224,12 +234,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             log(f"interrupted after {pipe.stats.frames} frames: saving the map and outputs")
             extra["interrupted"] = True
         pipe.finish()
-        for r in pipe.revised:                  # aligned by an attempt that ended with the session
-            outputs.add(r)
-        pipe.revised.clear()
-        if aligner is not None and reloc_wall_s is None and not pipe.relocalisation_failed:
-            reloc_wall_s = time.perf_counter() - t_start
-            log(_reloc_line(pipe, reloc_wall_s))
+        drain(at_end=True)
         if aligner is not None:
             extra["relocalisation"] = _reloc_summary(pipe, aligner, reloc_wall_s)
             if pipe.relocalisation_failed:

@@ -17,10 +17,9 @@ import numpy as np
 
 INVALID_ID = np.uint32(0xFFFFFFFF)   # Open3D's primitive id for a miss
 # Embree (Open3D) counts a hit at t = 0 (an origin on a surface: the renderer's light-baking rays
-# start 4 mm off a surface, which can put them on another one; 10 % of one room's ambient-occlusion
-# rays) and has no cracks between triangles that share an edge. Measured on 12,000 of those rays:
-# t >= 0 with a barycentric tolerance of 1e-6 disagreed with Open3D on 2 rays; t >= 1e-6 on 41
-_T_EPS_M = 0.0
+# start 4 mm off a surface, which can put them on another one; 20.5 % of one room's) and has no
+# cracks between triangles that share an edge. Measured on 12,000 of those rays: t >= 0 with a
+# barycentric tolerance of 1e-6 disagreed with Open3D on 2 rays; allowing t >= -1e-7, on 41
 _EDGE_EPS = 1e-6
 
 
@@ -84,7 +83,7 @@ class TorchRaycastingScene:
             v = (dx * qx + dy * qy + dz * qz) * inv
             th = (e2x * qx + e2y * qy + e2z * qz) * inv
             ok = ((det.abs() > 1e-12) & (u >= -_EDGE_EPS) & (v >= -_EDGE_EPS) & (u + v <= 1 + _EDGE_EPS)
-                  & (th >= -_T_EPS_M))
+                  & (th >= 0))
             best, idx = t.where(ok, th.clamp(min=0), inf).min(1)
             hit = t.isfinite(best)
             t_hit[sl] = best
