@@ -132,7 +132,7 @@ def cmd_run(args) -> int:
                               ground_truth=None if args.no_metrics else gt,
                               progress=None if args.quiet else _progress, hint_band_px=args.hint_band,
                               relocalise=not args.same_world, marker=marker, landmarks=not args.no_landmarks,
-                              align_in_line=args.align_in_line,
+                              align_in_line=args.align_in_line, revise_in_line=args.revise_in_line,
                               on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
@@ -602,6 +602,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "lands at the keyframe that started it (reproducible replays; each attempt stalls the "
                         "session, 13-15 s in the 7-Scenes revisit); default: in the background, taking "
                         "effect when done")
+    p.add_argument("--revise-in-line", action="store_true",
+                   help="revisit: once aligned, predict the keyframes kept from before the alignment again all in "
+                        "the keyframe that brought it (0.6-1.0 s there in the 7-Scenes revisit); default: one in "
+                        "each following frame that is not a keyframe")
     p.add_argument("--no-landmarks", action="store_true",
                    help="do not triangulate image features into the location's landmarks (13-21 ms per keyframe "
                         "in line, bench pipeline on 7-Scenes, made in the background after each keyframe's "

@@ -7,7 +7,9 @@ This is the only module that knows all of them. Modes (DESIGN.md §3):
   decay, so where the scene changed they win. With an `aligner` (a `RevisitAligner` on the
   stored map: a new capture session has its own world frame) keyframes are first predicted
   without hints and kept aside while the aligner looks for `map_T_session`; once it accepts,
-  the kept keyframes are fused into the stored map through it and hints start. Nothing is
+  the kept keyframes are predicted again with the stored map's hint and fused into it through
+  the alignment, one per frame between keyframes (`revise_in_line`: all at once, in the
+  keyframe that brought the acceptance), and hints start. Nothing is
   fused into the stored map before that; if the aligner gives up, the session's keyframes go
   into a fresh map of their own (`relocalisation_failed`). Without an aligner the session is
   taken to be in the map's world frame already and hints start at the first keyframe;
@@ -38,7 +40,7 @@ HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIG
                                 # offline hint from a whole earlier pass, like the training's full-TSDF hints
 REVISIT_CONFLICT_DECAY = 0.5    # revisit: stored weight x this where a new observation disagrees
 STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "landmarks", "relocalise", "marker",
-          "save")
+          "revise", "save")
 
 
 @dataclass
@@ -69,7 +71,8 @@ class PipelineStats:
 
     def summary(self) -> dict:
         def st(v):
-            return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "n": len(v)}
+            return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(np.max(v)),
+                    "n": len(v)}
         out = {"frames": self.frames, "no_pose": self.no_pose, "keyframes": self.keyframes,
                "predicted": self.predicted, "no_sources": self.no_sources, "buffer_cleared": self.buffer_cleared,
                "stages_ms": {k: st(self.timings_ms[k]) for k in STAGES if self.timings_ms.get(k)}}
@@ -109,7 +112,8 @@ class DepthPipeline:
 
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
                  keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
-                 stored_markers: Optional[dict] = None, landmarks=None, landmarks_alongside: bool = True):
+                 stored_markers: Optional[dict] = None, landmarks=None, landmarks_alongside: bool = True,
+                 revise_in_line: bool = False):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -132,6 +136,11 @@ class DepthPipeline:
         self.pending: list[tuple[Keyframe, tuple]] = []
         self.revised: list[Keyframe] = []   # re-predicted with the stored hint once aligned; drained by the caller
         self.repredicted = 0
+        # accepted, not re-predicted yet: one per frame that brings no keyframe work (a live
+        # pipeline would wait for frames there), so no keyframe waits for 4-5 extra predicts;
+        # `revise_in_line`: all at once, in the frame that brought the acceptance (the baseline)
+        self._to_revise: list[tuple[Keyframe, tuple]] = []
+        self.revise_in_line = revise_in_line
         self.relocalisation_failed = False
         self.aligned_at_keyframe: Optional[int] = None   # predicted keyframes before acceptance
         # optional marker anchor (`edge_app.marker`): observed in every posed frame (per-frame
@@ -148,6 +157,11 @@ class DepthPipeline:
         self.landmarks = landmarks
         self.landmarks_alongside = landmarks_alongside
         self._landmark_job = None           # the last keyframe's landmarks while they are being made
+
+    @property
+    def revisions_due(self) -> int:
+        """Keyframes from before the accepted alignment still to be predicted again."""
+        return len(self._to_revise)
 
     def wait_landmarks(self) -> None:
         """Wait for the landmarks being made in the background (re-raising their error) and
@@ -169,6 +183,7 @@ class DepthPipeline:
             self.buffer.lost()
             if self.buffer.cleared != before:
                 st.buffer_cleared += 1
+            self._revise_next()
             return None
         t: dict = {}
         T = np.asarray(frame.world_T_cam, np.float64)
@@ -179,6 +194,7 @@ class DepthPipeline:
         is_kf = self.buffer.is_keyframe(T)
         t["keyframe"] = (time.perf_counter() - t0) * 1000
         if not is_kf and not self.buffer.needs_padding(self.model.sources):
+            self._revise_next()
             return None
         t0 = time.perf_counter()
         prep = self.model.prepare(frame.rgb_hw3, frame.K_33)
@@ -293,12 +309,15 @@ class DepthPipeline:
                 self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "geometry")
         if self.map_T_session is None:
             self._settle(accepted=False)
+        while self._to_revise:
+            self._revise_next()
 
     def _settle(self, accepted: bool, map_T_session=None, by: str = "geometry") -> None:
         """Alignment found (or not): fuse the kept keyframes. Found: each is first predicted
         again with the stored map's hint (its prepared image, features and sources were kept),
         and the new prediction replaces it in `revised`: the first keyframes of a revisit
-        then get the stored map's benefit too, for one extra predict each."""
+        then get the stored map's benefit too, for one extra predict each, made by
+        `_revise_next` (here when `revise_in_line`)."""
         if accepted:
             if map_T_session is None:
                 map_T_session = self.aligner.accepted.map_T_session
@@ -312,13 +331,26 @@ class DepthPipeline:
             self.decay = 1.0
         for k, redo in self.pending:
             if accepted and redo is not None and self.mode != "no-hint":
-                prep, feats, src_feats, src_poses = redo
-                k = self._predict(k.frame_id, prep, feats, k.world_T_cam, src_feats, src_poses, hint=True,
-                                  min_conf=0.0, t={})
-                self.revised.append(k)
-                self.repredicted += 1
-            self.tsdf.integrate(k.depth_hw, k.K_33, self.map_T_session @ k.world_T_cam, conflict_decay=self.decay)
+                self._to_revise.append((k, redo))
+            else:
+                self.tsdf.integrate(k.depth_hw, k.K_33, self.map_T_session @ k.world_T_cam,
+                                    conflict_decay=self.decay)
         self.pending.clear()
+        while self.revise_in_line and self._to_revise:
+            self._revise_next()
+
+    def _revise_next(self) -> None:
+        """Predict the oldest keyframe kept from before the alignment again, with the stored
+        map's hint, fuse it and hand it over in `revised` (stage "revise")."""
+        if not self._to_revise:
+            return
+        t0 = time.perf_counter()
+        k, (prep, feats, src_feats, src_poses) = self._to_revise.pop(0)
+        k = self._predict(k.frame_id, prep, feats, k.world_T_cam, src_feats, src_poses, hint=True, min_conf=0.0, t={})
+        self.tsdf.integrate(k.depth_hw, k.K_33, self.map_T_session @ k.world_T_cam, conflict_decay=self.decay)
+        self.revised.append(k)
+        self.repredicted += 1
+        self.stats.add_time("revise", (time.perf_counter() - t0) * 1000)
 
     def _align(self, kf: Keyframe, t: dict, redo=None) -> None:
         """Before an accepted alignment: keep the keyframe aside and give it to the aligner;

@@ -70,21 +70,20 @@ def rss_mb() -> float:
 
 def timing_table(summary: dict) -> str:
     rows = summary.get("stages_ms", {})
-    lines = [f"{'stage':14s} {'median ms':>10s} {'p95 ms':>8s} {'n':>6s}", "-" * 41]
-    for k in STAGES:
-        if k in rows:
-            r = rows[k]
-            lines.append(f"{k:14s} {r['median']:10.2f} {r['p95']:8.2f} {r['n']:6d}")
+    lines = [f"{'stage':14s} {'median ms':>10s} {'p95 ms':>8s} {'max ms':>8s} {'n':>6s}", "-" * 50]
+
+    def row(name, r):
+        return f"{name:14s} {r['median']:10.2f} {r['p95']:8.2f} {r['max']:8.2f} {r['n']:6d}"
+    lines += [row(k, rows[k]) for k in STAGES if k in rows]
     if "per_keyframe_ms" in summary:
-        r = summary["per_keyframe_ms"]
-        lines.append(f"{'per keyframe':14s} {r['median']:10.2f} {r['p95']:8.2f} {r['n']:6d}")
+        lines.append(row("per keyframe", summary["per_keyframe_ms"]))
     return "\n".join(lines)
 
 
 def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, store: MapStore,
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
                 hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None,
-                landmarks: bool = True, align_in_line: bool = False) -> dict:
+                landmarks: bool = True, align_in_line: bool = False, revise_in_line: bool = False) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
@@ -103,6 +102,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     lands at the keyframe that started it (reproducible replays; a live session stalls while an
     attempt runs, 13-15 s each in the 7-Scenes revisit). Default: in a background thread, taking
     effect when done.
+    `revise_in_line`: once a revisit is aligned, predict all the keyframes kept from before it
+    again in the keyframe that brought the acceptance (0.6-1.0 s there in the 7-Scenes revisit).
+    Default: one in each following frame that is not a keyframe.
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
@@ -194,7 +196,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                     f"{len(stored_lm) if visual else 'no'} landmarks; map features in "
                     f"{time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
         pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
-                             stored_markers=stored_markers if relocalise else None, landmarks=builder)
+                             stored_markers=stored_markers if relocalise else None, landmarks=builder,
+                             revise_in_line=revise_in_line)
         reloc_wall_s = None
 
         def drain(at_end: bool = False) -> None:
@@ -307,6 +310,16 @@ def _reloc_line(pipe: DepthPipeline, wall_s: float) -> str:
             f"({how}); hints from now on")
 
 
+def _reloc_reason(pipe: DepthPipeline, aligner) -> str:
+    """Why the revisit was aligned, or why the last attempt was refused. Not simply the last
+    attempt's reason: after one aligner accepts, another's cancelled attempt may end later."""
+    if pipe.aligned_by == "marker":
+        return f"aligned by marker {pipe.marker_alignment['marker_id']}"
+    if pipe.aligned_by is not None:
+        return aligner.accepted.reason
+    return aligner.attempts[-1].reason if aligner.attempts else "no attempt (too few keyframes)"
+
+
 def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:
     """What timings.json records of a revisit's relocalisation."""
     ok = pipe.aligned_by is not None
@@ -315,7 +328,7 @@ def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:
             "wall_s_to_accept": None if not ok else round(wall_s, 2),
             "compute_s": round(aligner.time_s, 2), "attempts": len(aligner.attempts),
             "map_T_session": None if not ok else np.asarray(pipe.map_T_session).tolist(),
-            "last_reason": aligner.attempts[-1].reason if aligner.attempts else "no attempt (too few keyframes)",
+            "last_reason": _reloc_reason(pipe, aligner),
             "gave_up": bool(aligner.gave_up),
             "attempt_log": [a.to_dict() for a in aligner.attempts]}
 

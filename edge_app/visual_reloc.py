@@ -345,7 +345,9 @@ class VisualAligner(AlignerProgress):
             if not len(fm.sample_z):
                 continue
             K = scale_K(fm.K_33, fm.size_wh, cfg.verify_size_wh)
-            r, _ = self.stored_map.render(K, map_T_session @ fm.session_T_cam, size_wh=cfg.verify_size_wh)
+            # the depth alone (the render's confidence is not used here: 5-10 % of its time)
+            r = self.stored_map.ray_cast_depth(K, map_T_session @ fm.session_T_cam, cfg.verify_size_wh)
+            r = np.where(np.isfinite(r) & (r > 0), r, np.float32(0))
             s = np.array(cfg.verify_size_wh, np.float64) / fm.size_wh
             uv = np.floor((fm.sample_uv + 0.5) * s).astype(int)
             inside = (uv[:, 0] >= 0) & (uv[:, 0] < r.shape[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < r.shape[0])

@@ -102,7 +102,7 @@ def test_revisit_aligned_by_the_stored_marker(marked, tmp_path):
     s = run_session(moved_frames(frames[20:] + frames[:20], SESSION_T_MAP), model, "revisit", "room", tmp_path / "b",
                     store, marker=CFG, ground_truth=seq)
     r = s["relocalisation"]
-    assert r["accepted"] and r["method"] == "marker"
+    assert r["accepted"] and r["method"] == "marker" and r["last_reason"] == "aligned by marker 7"
     assert r["keyframes_to_accept"] >= 2 and r["repredicted_keyframes"] == r["keyframes_to_accept"]
     assert len(list((tmp_path / "b" / "depth").glob("*.png"))) == s["predicted"]
     shift, rot = alignment_error(np.asarray(r["map_T_session"]), invert_T(SESSION_T_MAP),

@@ -78,24 +78,35 @@ def test_revisit_hints_from_the_first_keyframe_and_saves_back(room, model, tmp_p
         run_session(frames, model, "revisit", "elsewhere", tmp_path / "c", store)
 
 
-def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(model, tmp_path, tmp_path_factory):
+@pytest.fixture(scope="module")
+def revisit_room(model, tmp_path_factory):
+    """(frames, store): room 31337 with procedural textures (the same with and without
+    ../shared/data) and its incremental map stored as "room"; tests load a fresh copy."""
+    empty = tmp_path_factory.mktemp("no_textures")
+    frames = _frames(render_room(tmp_path_factory, 31337, textures_dir=empty))
+    store = MapStore(tmp_path_factory.mktemp("maps"))
+    run_session(frames, model, "incremental", "room", tmp_path_factory.mktemp("a"), store, log=lambda *a: None)
+    return frames, store
+
+
+def _loose_aligner(stored, background: bool):
+    """A geometric aligner for the flow tests below, not the acceptance thresholds
+    (`bench_reloc` measures those): no confirmation is asked for, and the RMSE and agreement
+    limits are loosened for predicted depth (room 31337: 1.64 cm, 0.81 against 1.5 cm, 0.85)."""
+    from edge_app.relocalise import RelocConfig, Relocaliser, RevisitAligner
+    cfg = RelocConfig(confirm_keyframes=0, max_rmse_m=0.025, min_visible_agree=0.7)
+    return RevisitAligner(Relocaliser(stored, cfg), background=background)
+
+
+def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(model, revisit_room):
     """Geometric relocalisation in the background (`run`'s default): the session's frames run
     out while the attempt started at its 3rd keyframe is in flight. `finish` waits for it; it
     accepts, and the kept keyframes are predicted again with the stored map's hint (`revised`)
-    and fused into the stored map. What is tested is that flow, not the acceptance thresholds
-    (`bench_reloc` measures those): no confirmation is asked for, and the RMSE and agreement
-    limits are loosened for predicted depth (this room: 1.64 cm, 0.81 against 1.5 cm, 0.85).
-    Procedural textures, so that the room is the same with and without ../shared/data."""
-    from edge_app.relocalise import RelocConfig, Relocaliser, RevisitAligner, alignment_error
-    empty = tmp_path / "no_textures"
-    empty.mkdir()
-    room = render_room(tmp_path_factory, 31337, textures_dir=empty)
-    store = MapStore(tmp_path / "maps")
-    frames = _frames(room)
-    run_session(frames, model, "incremental", "room", tmp_path / "a", store, log=lambda *a: None)
+    and fused into the stored map."""
+    from edge_app.relocalise import RelocConfig, alignment_error
+    frames, store = revisit_room
     stored, _ = store.load("room")
-    cfg = RelocConfig(confirm_keyframes=0, max_rmse_m=0.025, min_visible_agree=0.7)
-    aligner = RevisitAligner(Relocaliser(stored, cfg), background=True)
+    aligner = _loose_aligner(stored, background=True)
     pipe = DepthPipeline(model, "revisit", tsdf=stored, aligner=aligner)
     for f in frames[20:]:
         pipe.process(f)
@@ -112,6 +123,46 @@ def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(mode
     assert [r.frame_id for r in pipe.revised] == [k.frame_id for k in kept]
     assert all(r.hint_coverage > 0.5 and k.hint_coverage == 0.0 for r, k in zip(pipe.revised, kept))
     assert stored.frames_integrated == fused_before + len(kept)
+
+
+def test_keyframes_kept_before_the_alignment_are_predicted_again_between_keyframes(model, revisit_room):
+    """The attempt at the 3rd keyframe accepts in line. By default none of the 3 kept keyframes
+    is predicted again in that keyframe: one is in each following frame that brings no keyframe
+    work, none in a keyframe, and `finish` does what is left. `revise_in_line` does all 3 in
+    the accepting keyframe (the old behaviour). The first one sees the same map either way (the
+    frame after the acceptance is no keyframe here), so its depth is the same."""
+    frames, store = revisit_room
+    runs = {}
+    for in_line in (False, True):
+        stored, _ = store.load("room")
+        pipe = DepthPipeline(model, "revisit", tsdf=stored, aligner=_loose_aligner(stored, background=False),
+                             revise_in_line=in_line)
+        log = []            # per frame: (a keyframe came out, revised so far, waiting for it)
+        # frames 20-31 (the attempt accepts at frame 30), then 0-19: the jump back brings a
+        # keyframe while kept keyframes still wait to be predicted again
+        for f in frames[20:32] + frames[:20]:
+            kf = pipe.process(f)
+            log.append((kf is not None, len(pipe.revised), pipe.revisions_due))
+        pipe.finish()
+        runs[in_line] = pipe, log
+    pipe, log = runs[False]
+    pipe_line, log_line = runs[True]
+    assert pipe.aligned_by == pipe_line.aligned_by == "geometry" and pipe.aligned_at_keyframe == 3
+    n = pipe.aligned_at_keyframe
+    at = next(i for i, (is_kf, _, due) in enumerate(log) if due)      # the accepting keyframe
+    assert log[at][0] and log[at][1:] == (0, n)
+    assert log_line[at] == (True, n, 0)                                 # in line: all at once
+    assert not log[at + 1][0]
+    assert any(is_kf and due for (_, _, due), (is_kf, _, _) in zip(log[at:], log[at + 1:])), log
+    for (was_kf, done, due), (is_kf, done_next, due_next) in zip(log[at:], log[at + 1:]):
+        assert done_next + due_next == n
+        assert done_next == (done if is_kf or not due else done + 1), log
+    assert pipe.repredicted == pipe_line.repredicted == n == len(pipe.revised) == len(pipe_line.revised)
+    assert [r.frame_id for r in pipe.revised] == [r.frame_id for r in pipe_line.revised]
+    assert pipe.stats.summary()["stages_ms"]["revise"]["n"] == n
+    np.testing.assert_allclose(pipe.revised[0].depth_hw, pipe_line.revised[0].depth_hw, rtol=1e-5)
+    assert all(r.hint_coverage > 0.5 for r in pipe.revised)
+    assert pipe.tsdf.frames_integrated == pipe_line.tsdf.frames_integrated
 
 
 def test_revisit_of_another_room_is_refused_and_leaves_the_stored_map(room, model, tmp_path):
@@ -245,9 +296,27 @@ def test_bench_pipeline_realtime_hands_frames_over_at_their_own_rate(room):
     t0 = time.perf_counter()
     res = bench_pipeline(room, DEFAULT_MODEL_DIR, repeats=1, progress=False, landmarks=False, realtime=True)
     assert time.perf_counter() - t0 >= len(res["variants"]) * span_s > 0
-    assert res["realtime"] and all(v["max_frame_lag_ms"] >= 0 for v in res["variants"].values())
+    assert res["realtime"] and all(np.isfinite(v["max_frame_lag_ms"]) for v in res["variants"].values())
     text = format_bench_pipeline(res)
     assert "at their own rate" in text and "largest frame lag" in text
+
+
+def test_realtime_feed_reports_how_late_a_pipeline_that_cannot_keep_up_is(room, model):
+    """The lag that `--realtime` reports: with every frame stamped at the same instant, a frame
+    is due at once, so its lag is the time spent on the frames before it. Lags then rise from 0
+    at the first frame, and the last one's is at least the wall time of the keyframes before it."""
+    import dataclasses
+    from tqdm import tqdm
+    from edge_app.bench import _feed
+    frames = [dataclasses.replace(f, timestamp_s=0.0) for f in _frames(room)]
+    frames.append(dataclasses.replace(frames[-1], frame_id=frames[-1].frame_id + 1))   # same pose: no keyframe
+    pipe = DepthPipeline(model, "incremental")
+    with tqdm(total=len(frames), disable=True) as bar:
+        lags_s = _feed(pipe, frames, True, bar)
+    assert len(lags_s) == len(frames) and lags_s[0] < 0.01
+    assert all(b > a for a, b in zip(lags_s, lags_s[1:]))
+    kf_ms = pipe.stats.keyframe_total_ms
+    assert pipe.stats.frames == len(frames) and len(kf_ms) >= 3 and lags_s[-1] >= sum(kf_ms) / 1000
 
 
 def test_run_feeds_the_serial_link_with_each_keyframe(room, model, tmp_path):

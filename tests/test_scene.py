@@ -228,6 +228,35 @@ def test_look_around_legs_turn_on_the_spot():
     np.testing.assert_allclose(plain[0][0][::60, :3, 3], gen_1_0, atol=1e-5)
 
 
+def test_mesh_written_without_open3d_reads_back_in_open3d(tmp_path, monkeypatch):
+    """`mesh.ply` on a machine without Open3D (the GPU lease) is written by numpy as a binary
+    triangle soup; Open3D reads it back with the same vertices, triangles and colours, and
+    merging its shared vertices gives the mesh the Open3D path writes."""
+    import sys
+    import open3d as o3d
+    rng = np.random.default_rng(0)
+    quad = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float64)
+    tris_t33 = np.concatenate([quad[[0, 1, 2]][None], quad[[0, 2, 3]][None], rng.uniform(-2, 2, (5, 3, 3))])
+    colours_t3 = rng.uniform(0, 1, (len(tris_t33), 3))
+    (tmp_path / "o3d").mkdir()
+    S._write_mesh(tmp_path / "o3d", tris_t33, colours_t3)
+    (tmp_path / "numpy").mkdir()
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "open3d", None)          # `import open3d` now raises ImportError
+        with pytest.raises(ImportError):
+            import open3d  # noqa: F401
+        S._write_mesh(tmp_path / "numpy", tris_t33, colours_t3)
+    soup = o3d.io.read_triangle_mesh(str(tmp_path / "numpy" / "mesh.ply"))
+    assert len(soup.vertices) == 3 * len(tris_t33) and len(soup.triangles) == len(tris_t33)
+    np.testing.assert_allclose(np.asarray(soup.vertices)[np.asarray(soup.triangles)], tris_t33, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(soup.vertex_colors).reshape(-1, 3, 3),
+                               np.repeat(colours_t3[:, None], 3, axis=1), atol=0.5 / 255 + 1e-6)
+    merged = o3d.io.read_triangle_mesh(str(tmp_path / "o3d" / "mesh.ply"))
+    soup.remove_duplicated_vertices()
+    assert len(soup.vertices) == len(merged.vertices) == 3 * len(tris_t33) - 2
+    assert not list(tmp_path.glob("*/.mesh.tmp.ply"))
+
+
 def test_room_sizes_over_seeds():
     lib = T.procedural_library()
     for seed in range(6):

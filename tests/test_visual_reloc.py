@@ -235,6 +235,7 @@ def test_revisit_session_relocalises_from_landmarks_end_to_end(kitchen, tmp_path
                     log=lambda *a: None)
     rel = r["relocalisation"]
     assert rel["accepted"] and rel["method"] == "visual" and rel["keyframes_to_accept"] == 0
+    assert rel["last_reason"] == next(a["reason"] for a in rel["attempt_log"] if a["accepted"] and a["kind"] == "visual")
     centres = np.array([(S @ f.world_T_cam)[:3, 3] for f in kitchen["revisit"]])
     e_m, e_deg = alignment_error(np.asarray(rel["map_T_session"]), invert_T(S), centres)
     assert e_m <= 0.05 and e_deg <= 2.0, (e_m, e_deg)
