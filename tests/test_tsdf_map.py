@@ -314,3 +314,26 @@ def test_fusing_and_rendering_wait_for_the_maps_lock():
         th.join(30)
         assert done[name].is_set()
     assert m.frames_integrated == 2
+
+
+def test_fusing_stored_blocks_again_does_not_grow_the_hash_map():
+    """Open3D grows its hash map when its size plus the number of keys asked for exceeds the
+    capacity, found or not; `integrate` asks only for the missing ones. A map at 2/3 of its
+    capacity fused from the same pose again (every block already stored) keeps its capacity,
+    and its voxels are those of a map that had room to spare."""
+    T = pose(10, 5)
+    d = room_depth(T)
+    n = TsdfMap(block_count=1 << 14)
+    n.integrate(d, K, T)
+    blocks = n.num_blocks
+    maps = {"tight": TsdfMap(block_count=int(1.5 * blocks)), "roomy": TsdfMap(block_count=1 << 14)}
+    caps = {}
+    for name, m in maps.items():
+        m.integrate(d, K, T)
+        caps[name] = m.vbg.hashmap().capacity()
+        m.integrate(d, K, T, conflict_decay=0.5)
+        assert m.num_blocks == blocks
+    assert maps["tight"].vbg.hashmap().capacity() == caps["tight"] < 2 * blocks
+    (ka, ta, wa), (kb, tb, wb) = (maps[k].to_arrays() for k in ("tight", "roomy"))
+    oa, ob = np.lexsort(ka.T), np.lexsort(kb.T)
+    assert np.array_equal(ka[oa], kb[ob]) and np.array_equal(ta[oa], tb[ob]) and np.array_equal(wa[oa], wb[ob])
