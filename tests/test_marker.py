@@ -112,3 +112,39 @@ def test_revisit_aligned_by_the_stored_marker(marked, tmp_path):
     rec = store.load("room")[1]["extra"][ALIGNMENT_META_KEY][store.session_id]
     assert rec["method"] == "marker" and rec["marker_id"] == 7
     assert "marker" in s["stages_ms"]
+
+
+def test_revisit_that_ends_right_after_its_alignment_writes_the_re_predicted_keyframes(marked, tmp_path):
+    """The frames stop at the one that brought the marker alignment, so the kept keyframes
+    are predicted again in `finish` (not between keyframes) and written at the end: their
+    depth PNGs are the new predictions, not the ones first handed out."""
+    from edge_app.depth_io import read_depth_png
+    from edge_app.depth_model import DepthModel
+    from edge_app.map_store import MapStore
+    from edge_app.run import run_session
+    _, frames, _ = marked
+    model = DepthModel(precision="int8")
+    store = MapStore(tmp_path / "maps")
+    run_session(frames[:24], model, "incremental", "room", tmp_path / "a", store, marker=CFG, log=lambda *a: None)
+    aligned = []
+
+    def log(line, *_):
+        aligned.append(str(line).startswith("revisit: aligned"))
+
+    def until_aligned(fs):
+        for f in fs:
+            if any(aligned):
+                return
+            yield f
+
+    first = {}
+    s = run_session(until_aligned(moved_frames(frames[20:] + frames[:20], SESSION_T_MAP)), model, "revisit", "room",
+                    tmp_path / "b", store, marker=CFG, log=log,
+                    on_keyframe=lambda kf: first.setdefault(kf.frame_id, kf.depth_hw.copy()))
+    r = s["relocalisation"]
+    assert r["accepted"] and r["method"] == "marker" and s["frames"] < 40
+    n = r["repredicted_keyframes"]
+    assert n == r["keyframes_to_accept"] >= 2 and s["stages_ms"]["revise"]["n"] == n
+    written = {fid: read_depth_png(tmp_path / "b" / "depth" / f"{fid}.png") for fid in first}
+    replaced = [fid for fid, d in first.items() if not np.allclose(written[fid], d, atol=2e-3)]
+    assert len(replaced) == n and len(written) == s["predicted"]
