@@ -604,7 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "effect when done")
     p.add_argument("--revise-in-line", action="store_true",
                    help="revisit: once aligned, predict the keyframes kept from before the alignment again all in "
-                        "the keyframe that brought it (0.6-1.0 s there in the 7-Scenes revisit); default: one in "
+                        "the keyframe that brought it (0.6-1.1 s there in the 7-Scenes revisit); default: one in "
                         "each following frame that is not a keyframe")
     p.add_argument("--no-landmarks", action="store_true",
                    help="do not triangulate image features into the location's landmarks (13-21 ms per keyframe "

@@ -103,7 +103,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     attempt runs, 13-15 s each in the 7-Scenes revisit). Default: in a background thread, taking
     effect when done.
     `revise_in_line`: once a revisit is aligned, predict all the keyframes kept from before it
-    again in the keyframe that brought the acceptance (0.6-1.0 s there in the 7-Scenes revisit).
+    again in the keyframe that brought the acceptance (0.6-1.1 s there in the 7-Scenes revisit).
     Default: one in each following frame that is not a keyframe.
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).

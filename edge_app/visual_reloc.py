@@ -345,7 +345,7 @@ class VisualAligner(AlignerProgress):
             if not len(fm.sample_z):
                 continue
             K = scale_K(fm.K_33, fm.size_wh, cfg.verify_size_wh)
-            # the depth alone (the render's confidence is not used here: 5-10 % of its time)
+            # the depth alone (the render's confidence, 6-12 % of its time, is not used here)
             r = self.stored_map.ray_cast_depth(K, map_T_session @ fm.session_T_cam, cfg.verify_size_wh)
             r = np.where(np.isfinite(r) & (r > 0), r, np.float32(0))
             s = np.array(cfg.verify_size_wh, np.float64) / fm.size_wh
