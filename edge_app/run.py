@@ -98,10 +98,11 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     `landmarks` (streaming modes with a location): triangulate the keyframes' image features
     into landmarks stored next to the map (`edge_app.visual_reloc`); a revisit is then
     relocalised from them as well as from geometry, whichever accepts first.
-    `align_in_line`: run the geometric alignment attempts in the pipeline's thread, so that each
-    lands at the keyframe that started it (reproducible replays; a live session stalls while an
-    attempt runs, 13-15 s each in the 7-Scenes revisit). Default: in a background thread, taking
-    effect when done.
+    `align_in_line`: run the geometric alignment attempts, and the visual aligner's check against
+    the stored map, in the pipeline's thread, so that each lands at the keyframe that started it
+    (reproducible replays; a live session stalls while an attempt runs, 13-15 s each in the
+    7-Scenes revisit, 0.3-0.45 s for the check). Default: in background threads, taking effect
+    when done (a visual check: at the next keyframe).
     `revise_in_line`: once a revisit is aligned, predict all the keyframes kept from before it
     again in the keyframe that brought the acceptance (0.6-1.1 s there in the 7-Scenes revisit).
     Default: one in each following frame that is not a keyframe.
@@ -189,8 +190,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 from .visual_reloc import FirstAccepted, VisualAligner
                 t0 = time.perf_counter()
                 reloc = Relocaliser(tsdf)
-                visual = (VisualAligner(stored_lm, stored_map=tsdf) if stored_lm is not None and len(stored_lm)
-                          else None)
+                visual = (VisualAligner(stored_lm, stored_map=tsdf, background=not align_in_line)
+                          if stored_lm is not None and len(stored_lm) else None)
                 aligner = FirstAccepted(visual, RevisitAligner(reloc, background=not align_in_line))
                 log(f"revisit: relocalising against {location!r} ({tsdf.num_blocks} blocks, "
                     f"{len(stored_lm) if visual else 'no'} landmarks; map features in "

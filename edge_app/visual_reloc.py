@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import io
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -315,33 +316,55 @@ class VisualAligner(AlignerProgress):
 
     by = "visual"          # what `FirstAccepted.accepted_by` reports when this one accepts
 
-    def __init__(self, landmarks: Landmarks, config: VisualConfig = VisualConfig(), stored_map=None):
+    def __init__(self, landmarks: Landmarks, config: VisualConfig = VisualConfig(), stored_map=None,
+                 background: bool = False):
         """`stored_map`: the location's `TsdfMap` (same world frame as `landmarks`); a
         transform the landmarks agree on is then also checked against its surfaces (see
-        VisualConfig). None: landmarks alone decide."""
+        VisualConfig). None: landmarks alone decide. `background`: that check (6-10 ray
+        casts, 0.3-0.45 s on the 7-Scenes revisit) runs in a worker thread on the frames of
+        its attempt, and its verdict takes effect at the next `observe` (or `finish`), one
+        keyframe later than in line; the attempts and verdicts are the same."""
         self.lm = landmarks
         self.config = config
         self.stored_map = stored_map
+        self.background = background
         self.frames: list[_FrameMatches] = []
         self.attempts: list[Alignment] = []
         self.accepted: Optional[Alignment] = None
         self.keyframes_seen = 0
         self.gave_up = False
+        self._check = None              # (attempt, its verdict's future) while a check runs in the background
+        self._cancelled = False
 
     def add_keyframe(self, depth_hw, K_33, session_T_cam) -> None:
         """A predicted keyframe's depth: not used (see `observe`)."""
         return None
 
-    def surface_check(self, map_T_session: np.ndarray) -> tuple[int, float, float, float]:
-        """(samples, agree, behind, ratio) of the recent keyframes' own landmark depths z
-        against the stored map's depth d rendered at map_T_session: samples = landmarks where
-        the map has a surface; agree / behind = fractions of those (diagnostics, see
-        VisualConfig); ratio = median z / d, the test (a map fused from predicted depth can be
-        off in scale, not in shape)."""
+    @property
+    def in_flight(self) -> bool:
+        """A check against the stored map is running in the background."""
+        return self._check is not None
+
+    def finish(self) -> Optional[Alignment]:
+        """End of the session: wait for the check in flight and let its verdict take effect."""
+        return self._collect(next_keyframe=False)
+
+    def cancel(self) -> None:
+        """No alignment is needed any more (another aligner accepted): a verdict still to
+        come is recorded but changes nothing, and no new attempt is made."""
+        self._cancelled = True
+        self.gave_up = self.accepted is None
+
+    def surface_check(self, map_T_session: np.ndarray, frames=None) -> tuple[int, float, float, float]:
+        """(samples, agree, behind, ratio) of the recent keyframes' (or `frames`') own
+        landmark depths z against the stored map's depth d rendered at map_T_session: samples
+        = landmarks where the map has a surface; agree / behind = fractions of those
+        (diagnostics, see VisualConfig); ratio = median z / d, the test (a map fused from
+        predicted depth can be off in scale, not in shape)."""
         cfg = self.config
         n = agree = behind = 0
         log_ratio = []
-        for fm in self.frames:
+        for fm in self.frames if frames is None else frames:
             if not len(fm.sample_z):
                 continue
             K = scale_K(fm.K_33, fm.size_wh, cfg.verify_size_wh)
@@ -366,8 +389,9 @@ class VisualAligner(AlignerProgress):
     def observe(self, features: FrameFeatures) -> Optional[Alignment]:
         """One keyframe's features (every keyframe, predicted or not). Returns this keyframe's
         attempt, or None once done."""
+        collected = self._collect(next_keyframe=True)
         if self.done:
-            return None
+            return collected
         cfg = self.config
         t0 = time.perf_counter()
         self.keyframes_seen += 1
@@ -377,17 +401,46 @@ class VisualAligner(AlignerProgress):
                            sample_uv=features.sample_uv_n2, sample_z=features.sample_z_n)
         fm.candidate = self._frame_candidate(fm)
         self.frames = (self.frames + [fm])[-cfg.max_frames:]
-        a = self._attempt(fm)
+        a, check = self._attempt(fm)
         a.time_s = time.perf_counter() - t0
         a.keyframes = self.keyframes_seen
         self.attempts.append(a)
+        if check is not None:           # the verdict waits for the stored map's check
+            self._check = (a, _check_worker().submit(self._timed_check, a.map_T_session, list(self.frames)))
+            return a
+        self._conclude(a)
+        return a
+
+    def _timed_check(self, map_T_session: np.ndarray, frames) -> tuple:
+        t0 = time.perf_counter()
+        return self.surface_check(map_T_session, frames), time.perf_counter() - t0
+
+    def _collect(self, next_keyframe: bool) -> Optional[Alignment]:
+        """The verdict of the check in flight (waited for; it usually ended while the
+        keyframe's depth was predicted), applied as it would have been in line; it takes
+        effect at the keyframe being observed (`next_keyframe`) or at the end."""
+        if self._check is None:
+            return None
+        (a, future), self._check = self._check, None
+        surface, check_s = future.result()
+        a.time_s += check_s
+        a.ready_keyframes = self.keyframes_seen + int(next_keyframe)
+        self._judge(a, [], surface)
+        if self._cancelled:
+            a.accepted = False
+            a.reason = "stopped: no alignment needed any more (it would have been: " + a.reason + ")"
+            return a
+        self._conclude(a)
+        return a
+
+    def _conclude(self, a: Alignment) -> None:
+        cfg = self.config
         if a.accepted:
             a.confirmed = True
             self.accepted = a
         if (self.accepted is None and cfg.give_up_after_keyframes is not None
                 and self.keyframes_seen >= cfg.give_up_after_keyframes):
             self.gave_up = True
-        return a
 
     def _frame_candidate(self, fm: _FrameMatches) -> Optional[np.ndarray]:
         """map_T_session from one keyframe's PnP RANSAC, or None."""
@@ -449,12 +502,14 @@ class VisualAligner(AlignerProgress):
                 break
         return T
 
-    def _attempt(self, newest: _FrameMatches) -> Alignment:
+    def _attempt(self, newest: _FrameMatches) -> tuple[Alignment, Optional[str]]:
+        """(attempt, "check"): the attempt from the landmarks, judged unless it still needs
+        the stored map's check and that runs in the background (then "check")."""
         cfg = self.config
         cands = [fm.candidate for fm in self.frames if fm.candidate is not None]
         if not cands:
             return Alignment(False, f"no keyframe has {cfg.min_frame_inliers} PnP inliers among its "
-                                    f"{len(newest.X_n3)} landmark matches yet", kind="visual")
+                                    f"{len(newest.X_n3)} landmark matches yet", kind="visual"), None
         best, best_n = None, -1
         for c in cands:
             res = self._residuals(invert_T(c), self.frames)
@@ -490,7 +545,20 @@ class VisualAligner(AlignerProgress):
             why.append(f"the supporting landmarks lie on one surface ({thickness * 100:.1f} cm off their plane "
                        f"< {cfg.min_inlier_thickness_m * 100:.0f} cm: a repeated texture can do that)")
         if not why and self.stored_map is not None:
-            n_s, agree, behind, ratio = self.surface_check(a.map_T_session)
+            if self.background:
+                a.reason = "waiting for the check against the stored map"
+                return a, "check"
+            self._judge(a, why, self.surface_check(a.map_T_session))
+        else:
+            self._judge(a, why, None)
+        return a, None
+
+    def _judge(self, a: Alignment, why: list, surface) -> None:
+        """The verdict and its reason, from the landmarks' refusals `why` and the stored
+        map's check `surface` (samples, agree, behind, ratio; None: not run)."""
+        cfg = self.config
+        if surface is not None:
+            n_s, agree, behind, ratio = surface
             a.visible_agree, a.see_through, a.surface_samples, a.surface_ratio = agree, behind, n_s, ratio
             if n_s < cfg.verify_min_samples:
                 why.append(f"only {n_s} of the session's landmarks fall on the map's surfaces "
@@ -502,9 +570,20 @@ class VisualAligner(AlignerProgress):
         a.accepted = not why
         checked = (f"; landmarks at {a.surface_ratio:.2f} x the map's depth ({a.surface_samples} landmarks)"
                    if self.stored_map is not None else "")
-        a.reason = (f"accepted: {n_in} inliers from {agreeing} keyframes, RMSE {rmse:.2f} px{checked}"
-                    if not why else "; ".join(why))
-        return a
+        a.reason = (f"accepted: {a.inliers} inliers from {a.agreeing_frames} keyframes, RMSE {a.reproj_rmse_px:.2f} "
+                    f"px{checked}" if not why else "; ".join(why))
+
+
+_CHECK_WORKER: Optional[ThreadPoolExecutor] = None
+
+
+def _check_worker() -> ThreadPoolExecutor:
+    """The thread background surface checks run in (not the geometric attempts' worker:
+    a check must not queue behind an attempt of several seconds)."""
+    global _CHECK_WORKER
+    if _CHECK_WORKER is None:
+        _CHECK_WORKER = ThreadPoolExecutor(1, thread_name_prefix="visual-check")
+    return _CHECK_WORKER
 
 
 class FirstAccepted:

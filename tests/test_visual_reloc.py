@@ -152,15 +152,20 @@ def test_other_rooms_are_refused_against_the_kitchen_and_the_kitchen_against_the
         assert al.accepted is None, al.attempts[-1].reason
 
 
-def test_surface_check_sees_a_wrong_transform_through_the_maps_shape(kitchen, seven_scenes_path):
+@pytest.fixture(scope="module")
+def kitchen_map(seven_scenes_path):
+    """A stored TSDF of the first visit (ground-truth depth of every 2nd frame of 0-99)."""
+    from edge_app.bench_reloc import build_map, load_views
+    return build_map(*load_views(open_sequence(seven_scenes_path), range(0, 100, 2)))
+
+
+def test_surface_check_sees_a_wrong_transform_through_the_maps_shape(kitchen, kitchen_map):
     """The session's own landmarks against a stored TSDF (ground-truth depth of frames 0-99):
     at the true transform their median depth ratio to its surfaces is ~1 (measured 1.05; only
     0.44 agree within 5 cm + 3 %: ORB corners sit on depth edges); shifted 60 cm along
     the view and turned 10 deg, the ratio is far off, and a candidate there is refused."""
-    from edge_app.bench_reloc import build_map, load_views
     from edge_app.geometry import rotation_about
-    seq = open_sequence(seven_scenes_path)
-    tsdf = build_map(*load_views(seq, range(0, 100, 2)))
+    tsdf = kitchen_map
     al = VisualAligner(kitchen["landmarks"], stored_map=tsdf)
     b = LandmarkBuilder()
     for f in _keyframes(kitchen["revisit"])[:2]:
@@ -174,6 +179,44 @@ def test_surface_check_sees_a_wrong_transform_through_the_maps_shape(kitchen, se
     n_w, agree_w, _, ratio_w = al.surface_check(wrong)
     lo, hi = VisualConfig().verify_ratio_range
     assert agree_w < agree / 2 and not lo <= ratio_w <= hi, (agree_w, ratio_w)
+
+
+def test_the_stored_maps_check_in_the_background_gives_the_verdicts_of_the_check_in_line(kitchen, kitchen_map):
+    """`background=True`: the check against the stored map runs in a worker; its verdict
+    takes effect at the next keyframe (or at `finish`), and the attempts, verdicts and
+    transforms are those of the check in line. Cancelled while it runs: recorded, not accepted."""
+    b = LandmarkBuilder()
+    feats = [b.add_keyframe(f.rgb_hw3, f.K_33, f.world_T_cam) for f in _keyframes(kitchen["revisit"])[:6]]
+    line = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map)
+    for x in feats:
+        line.observe(x)
+        if line.done:
+            break
+    assert line.accepted is not None, [a.reason for a in line.attempts]
+    k = line.accepted.keyframes
+    assert k < len(feats) and line.accepted.ready_keyframes == 0
+    bg = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map, background=True)
+    for x in feats[:k]:
+        bg.observe(x)
+    assert bg.in_flight and bg.accepted is None and bg.attempts[-1].reason.startswith("waiting")
+    assert bg.observe(feats[k]) is bg.accepted and bg.accepted is not None and not bg.in_flight
+    assert bg.accepted.ready_keyframes == k + 1 and bg.keyframes_seen == k      # the k+1-th was not used
+    assert [(a.accepted, a.reason, a.keyframes) for a in bg.attempts] == \
+        [(a.accepted, a.reason, a.keyframes) for a in line.attempts]
+    for a, c in zip(bg.attempts, line.attempts):
+        np.testing.assert_allclose(a.map_T_session, c.map_T_session, atol=1e-9)
+        assert (a.surface_ratio, a.surface_samples) == (c.surface_ratio, c.surface_samples)
+    at_end = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map, background=True)
+    for x in feats[:k]:
+        at_end.observe(x)
+    at_end.finish()
+    assert at_end.accepted is not None and at_end.accepted.ready_keyframes == k
+    stopped = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map, background=True)
+    for x in feats[:k]:
+        stopped.observe(x)
+    stopped.cancel()
+    stopped.finish()
+    assert stopped.accepted is None and stopped.gave_up and stopped.attempts[-1].reason.startswith("stopped")
 
 
 def test_first_accepted_takes_the_visual_alignment_and_reports_the_method(kitchen):
@@ -217,7 +260,9 @@ def test_joint_refinement_recovers_a_perturbed_transform():
 def test_revisit_session_relocalises_from_landmarks_end_to_end(kitchen, tmp_path):
     """run_session: a first visit (frames 0-99, incremental, shipped model) stores the map and
     its landmarks; the moved revisit (frames 100-199) is aligned by them within 5 cm / 2 deg
-    before its first predicted keyframe, records the alignment with its method in the map
+    at its second predicted keyframe (the check against the stored map that accepts at the
+    first runs in the background; that keyframe is predicted again with the stored map's
+    hint), records the alignment with its method in the map
     header, adds its landmarks and gets hints (the Abs Rel against the aligned revisit is
     `eval revisit`'s measurement: 10/10 within 1.1 %)."""
     from edge_app.depth_model import DepthModel
@@ -234,7 +279,8 @@ def test_revisit_session_relocalises_from_landmarks_end_to_end(kitchen, tmp_path
     r = run_session(moved_frames(kitchen["revisit"], S), model, "revisit", "kitchen", tmp_path / "b", store,
                     log=lambda *a: None)
     rel = r["relocalisation"]
-    assert rel["accepted"] and rel["method"] == "visual" and rel["keyframes_to_accept"] == 0
+    assert rel["accepted"] and rel["method"] == "visual" and rel["keyframes_to_accept"] == 1
+    assert rel["repredicted_keyframes"] == 1
     assert rel["last_reason"] == next(a["reason"] for a in rel["attempt_log"] if a["accepted"] and a["kind"] == "visual")
     centres = np.array([(S @ f.world_T_cam)[:3, 3] for f in kitchen["revisit"]])
     e_m, e_deg = alignment_error(np.asarray(rel["map_T_session"]), invert_T(S), centres)
