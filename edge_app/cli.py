@@ -238,6 +238,8 @@ def cmd_eval_model(args) -> int:
     from .depth_model import DepthModel
     from .model_eval import evaluate_modes, format_modes_table
     model = DepthModel(args.model, args.precision, threads=args.threads)
+    if args.record and args.hint_band:
+        raise ValueError("--record stores the pipeline's default renderer's figures: leave --hint-band out")
     if args.rooms is not None:
         if args.record or args.consistency or args.keep or args.frames:
             raise ValueError("--record, --consistency, --keep and --frames take one --dataset, not --rooms "
@@ -245,14 +247,15 @@ def cmd_eval_model(args) -> int:
         from .rooms_eval import evaluate_rooms, format_rooms_modes_table
         res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
             model, seeds, root, args.modes.split(","), args.room_frames,
-            progress=None if args.quiet else _progress, log=_log(args)))
+            progress=None if args.quiet else _progress, log=_log(args), hint_band_px=args.hint_band))
         print(format_rooms_modes_table(res))
         _write_json(args.json, res)
         return 0
     seq = open_sequence(args.dataset)
     results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else _progress,
-                             frames=args.frames, out_dir=args.keep)
-    print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"))
+                             frames=args.frames, out_dir=args.keep, hint_band_px=args.hint_band)
+    print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"
+                             + (f", hints withheld within {args.hint_band} px of depth edges" if args.hint_band else "")))
     extra = {}
     if args.consistency:
         from .consistency import check_consistency
@@ -268,7 +271,8 @@ def cmd_eval_model(args) -> int:
         print(format_split_table(split))
         extra = {"consistency": {"flagged": cons["flagged"], "geometry_abs_rel": cons["geometry_abs_rel"],
                                  "split": split}}
-    _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "results": results, **extra})
+    _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "hint_band_px": args.hint_band,
+                            "results": results, **extra})
     if args.record:
         from .model_eval import record_in_manifest
         key = record_in_manifest(args.model, args.record, args.precision, results, str(args.dataset))
@@ -536,6 +540,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated, from no-hint, incremental, revisit (after incremental), offline")
     p.add_argument("--keep", default=None, help="keep each mode's outputs under this folder")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--hint-band", type=int, default=0,
+                   help="withhold hints within N px of depth edges, as `run --hint-band` (0: the paper's renderer)")
     p.add_argument("--consistency", action="store_true",
                    help="also score each mode separately over the keyframes whose images agree with the "
                         "ground truth and poses and over those `eval consistency` flags")

@@ -20,9 +20,11 @@ from .run import run_session
 ORDER = ("no-hint", "incremental", "revisit", "offline")
 
 
-def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, out_dir=None) -> list[dict]:
+def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, out_dir=None,
+                   hint_band_px: int = 0) -> list[dict]:
     """[{"mode", "mean" (metrics), "per_keyframe" (metrics with frame_id), "per_keyframe_ms"
-    (median), "stages_ms", "hint_coverage", "keyframes"}] in the order of `modes`."""
+    (median), "stages_ms", "hint_coverage", "keyframes"}] in the order of `modes`.
+    `hint_band_px`: the hint renderer's silhouette band (`TsdfMap.render`; 0 = the paper's)."""
     from sim.camera import SimulatedCamera
 
     modes = list(modes)
@@ -34,7 +36,8 @@ def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, ou
         res = []
         for mode in modes:
             s = run_session(SimulatedCamera(seq, stop=frames), model, mode, "eval", root / mode, store,
-                            ground_truth=seq, progress=progress, log=lambda *a: None, relocalise=False)
+                            ground_truth=seq, progress=progress, log=lambda *a: None, relocalise=False,
+                            hint_band_px=hint_band_px)
             res.append({"mode": mode, "mean": s["metrics"], "per_keyframe": s["per_frame_metrics"],
                         "keyframes": s["predicted"],
                         "per_keyframe_ms": s["per_keyframe_ms"]["median"], "stages_ms": s["stages_ms"],

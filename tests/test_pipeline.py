@@ -258,6 +258,16 @@ def test_eval_model_scores_every_mode(room, tmp_path):
         evaluate_modes(room, model, ["revisit"])
 
 
+def test_eval_model_hint_band_withholds_hints_at_depth_edges(room, model):
+    """`eval model --hint-band N` renders the hints as `run --hint-band N`: fewer hinted pixels
+    in the hint modes, and the no-hint mode is not touched."""
+    from edge_app.model_eval import evaluate_modes
+    modes = ["no-hint", "incremental", "revisit"]
+    plain, band = (evaluate_modes(room, model, modes, frames=30, hint_band_px=b) for b in (0, 2))
+    assert plain[0]["mean"] == band[0]["mean"] and band[0]["hint_coverage"] == 0
+    assert band[2]["hint_coverage"] < plain[2]["hint_coverage"] and band[1]["hint_coverage"] < plain[1]["hint_coverage"]
+
+
 def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
     """`bench pipeline`: per-stage medians for edge int8 and fp32, for int8 with the landmarks
     in line after the depth (the baseline of making them in the background) and for int8 with
