@@ -55,20 +55,12 @@ def room_datasets(model: DepthModel, seeds: Sequence[int], root, frames: int = R
                   log: Callable = print) -> list[Path]:
     """Render (or reuse, when already complete under `root`) one room per seed at the model's
     input size; returns their dataset folders in seed order. A reused room rendered with another
-    frame count, size or frame rate is refused (ValueError naming it), not scored silently."""
-    import json
-    from sim.rooms import render_scenes, scene_dir
+    frame count, size or frame rate is refused (`render_scenes`: ValueError naming it), not
+    scored silently."""
+    from sim.rooms import render_scenes
     check_unseen(model, seeds)
     if frames < 2:
         raise ValueError(f"a room needs at least 2 frames, got {frames}")
-    want = {"frames": frames, "size_wh": list(model.image_wh), "fps": ROOM_FPS}
-    for seed in seeds:
-        info = scene_dir(root, seed) / "scene.json"
-        if info.is_file():
-            meta = json.loads(info.read_text())
-            have = {"frames": len(open_sequence(info.parent)), "size_wh": meta.get("size_wh"), "fps": meta.get("fps")}
-            if have != want:
-                raise ValueError(f"{info.parent} was rendered with {have}, not {want}: use another rooms folder")
     return render_scenes(root, seeds, frames, model.image_wh, ROOM_FPS, log=log)
 
 

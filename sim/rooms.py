@@ -25,6 +25,19 @@ def scene_settings(seed: int) -> dict:
     return {"speed": float(np.round(rng.uniform(0.6, 1.8), 3))}
 
 
+def reused_mismatch(folder: Path, frames: int, size_wh, fps: float, look_around: float) -> dict:
+    """{setting: (rendered, asked)} for each setting in which the complete scene in `folder`
+    differs from the set being rendered (frame count, image size, frame rate, look_around):
+    a set mixes no rooms of another kind."""
+    from edge_app.datasets import OwnSequence
+    meta = json.loads((folder / "scene.json").read_text())
+    have = {"frames": len(OwnSequence(folder)) if (folder / "frames.jsonl").is_file() else None,
+            "size_wh": list(meta["size_wh"]) if meta.get("size_wh") is not None else None,
+            "fps": meta.get("fps"), "look_around": float(meta.get("look_around", 0.0))}
+    want = {"frames": int(frames), "size_wh": list(size_wh), "fps": float(fps), "look_around": float(look_around)}
+    return {k: (have[k], want[k]) for k in want if have[k] != want[k]}
+
+
 def _render_one(job) -> dict:
     from sim.scene import generate_scene
 
@@ -41,19 +54,21 @@ def render_scenes(root, seeds, frames: int, size_wh=(256, 192), fps: float = 10.
                   textures_dir=None) -> list[Path]:
     """Render every seed not yet complete under `root` (in `workers` processes); returns the
     scene folders in seed order. A scene is complete once its `scene.json` exists (the
-    generator writes it last). A complete scene rendered with another `look_around` raises
-    ValueError (naming it) rather than mixing two kinds of path in one set. `raycaster` and
-    `textures_dir`: as `sim.scene.generate_scene`."""
+    generator writes it last). A complete scene rendered with another frame count, size, frame
+    rate or `look_around` raises ValueError (naming it and the settings) before anything is
+    rendered, rather than mixing rooms of two kinds in one set. `raycaster` and `textures_dir`:
+    as `sim.scene.generate_scene`."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     seeds = list(seeds)
     for s in seeds:
-        info = scene_dir(root, s) / "scene.json"
-        if info.is_file():
-            have = float(json.loads(info.read_text()).get("look_around", 0.0))
-            if have != look_around:
-                raise ValueError(f"{info.parent}: rendered with look_around={have:g}, asked for "
-                                 f"{look_around:g}; use another --root")
+        folder = scene_dir(root, s)
+        if (folder / "scene.json").is_file():
+            diff = reused_mismatch(folder, frames, size_wh, fps, look_around)
+            if diff:
+                raise ValueError(f"{folder} was rendered with " + ", ".join(f"{k}={h}" for k, (h, _) in diff.items())
+                                 + ", asked for " + ", ".join(f"{k}={w}" for k, (_, w) in diff.items())
+                                 + "; use another folder")
     todo = [(scene_dir(root, s), s, frames, tuple(size_wh), fps, look_around, raycaster, textures_dir)
             for s in seeds if not (scene_dir(root, s) / "scene.json").is_file()]
     t0 = time.perf_counter()

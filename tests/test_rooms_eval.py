@@ -89,4 +89,4 @@ def test_hint_probe_over_rooms(tmp_path):
     assert "helped" in r.stdout and "incremental" in r.stdout
     # a kept room made with another frame count is refused, not scored as if it were the asked one
     r = _cli("eval", "hints", "--rooms", "27182", "--room-frames", "20", "--rooms-dir", str(rooms), "--quiet")
-    assert r.returncode != 0 and "scene_27182 was rendered with" in r.stderr and "'frames': 16" in r.stderr
+    assert r.returncode != 0 and "scene_27182 was rendered with frames=16, asked for frames=20" in r.stderr

@@ -372,15 +372,22 @@ def test_non_empty_out_dir_needs_overwrite(tmp_path):
 
 
 def test_training_set_refuses_to_mix_path_kinds(tmp_path):
-    """`models.scenes` keeps one look_around per root: a complete scene rendered with another
-    value is refused by name before anything is rendered, and the CLI exits 2."""
-    import json
+    """`models.scenes` keeps one kind of room per root: a complete scene rendered with another
+    look_around, size, frame rate or frame count is refused by name before anything is
+    rendered, and the CLI exits 2; a matching one is reused as it is."""
     from models.scenes import main, render_scenes, scene_dir
+    quiet = {"log": lambda *_: None}
+    render_scenes(tmp_path, [1000], 2, (64, 48), fps=10.0, **quiet)
     d = scene_dir(tmp_path, 1000)
-    d.mkdir(parents=True)
-    (d / "scene.json").write_text(json.dumps({"seed": 1000, "look_around": 0.0}))
-    with pytest.raises(ValueError, match="scene_01000.*look_around=0"):
-        render_scenes(tmp_path, [1000, 1001], 2, (64, 48), look_around=0.25, log=lambda *_: None)
+    mtime = (d / "scene.json").stat().st_mtime_ns
+    assert render_scenes(tmp_path, [1000], 2, (64, 48), fps=10.0, **quiet) == [d]
+    assert (d / "scene.json").stat().st_mtime_ns == mtime
+    for kw, text in (({"look_around": 0.25}, "look_around=0.0, asked for look_around=0.25"),
+                     ({"size_wh": (96, 72)}, r"size_wh=\[64, 48\], asked for size_wh=\[96, 72\]"),
+                     ({"fps": 30.0}, "fps=10.0, asked for fps=30.0"), ({"frames": 3}, "frames=2, asked for frames=3")):
+        args = {"frames": 2, "size_wh": (64, 48), "fps": 10.0, **kw}
+        with pytest.raises(ValueError, match="scene_01000 was rendered with " + text):
+            render_scenes(tmp_path, [1000, 1001], args.pop("frames"), args.pop("size_wh"), **args, **quiet)
     assert not scene_dir(tmp_path, 1001).exists()
     with pytest.raises(SystemExit) as e:
         main(["--root", str(tmp_path), "--train", "2", "--val", "0", "--look-around", "0.25"])
