@@ -388,7 +388,8 @@ class VisualAligner(AlignerProgress):
 
     def observe(self, features: FrameFeatures) -> Optional[Alignment]:
         """One keyframe's features (every keyframe, predicted or not). Returns this keyframe's
-        attempt, or None once done."""
+        attempt, or once done the attempt whose background verdict took effect here (None if
+        there was none)."""
         collected = self._collect(next_keyframe=True)
         if self.done:
             return collected
