@@ -24,7 +24,6 @@ Poses `world_T_cam` (metres, OpenCV axes). Frames without a valid pose are skipp
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
@@ -34,6 +33,7 @@ from .depth_model import DepthModel, Prepared
 from .frame import Frame
 from .keyframes import KeyframeBuffer, source_penalty
 from .tsdf_map import TsdfMap
+from .workers import worker
 
 MODES = ("incremental", "revisit", "offline", "no-hint")
 HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIGN.md §3); revisit and
@@ -90,19 +90,6 @@ class _KF:
     world_T_cam: np.ndarray
     prep: Prepared
     feats_chw: np.ndarray
-
-
-_WORKER: Optional[ThreadPoolExecutor] = None
-
-
-def _landmark_worker() -> ThreadPoolExecutor:
-    """One background thread for the landmark stage. ORB and matching release the GIL, so a
-    keyframe's landmarks are made while the pipeline goes on with the next frames instead of
-    holding up its depth (`bench pipeline` measures the effect)."""
-    global _WORKER
-    if _WORKER is None:
-        _WORKER = ThreadPoolExecutor(1, thread_name_prefix="landmarks")
-    return _WORKER
 
 
 class DepthPipeline:
@@ -231,7 +218,9 @@ class DepthPipeline:
             if background:                      # made while the next frames come in
                 self.wait_landmarks()           # the previous keyframe's: at most one job at a time
                 # copies: the caller may reuse the frame's buffers once `process` returns
-                self._landmark_job = _landmark_worker().submit(self._add_landmarks, frame.rgb_hw3.copy(),
+                # ORB and matching release the GIL: the landmarks are made while the next frames
+                # come in instead of holding up this keyframe's depth (`bench pipeline` measures it)
+                self._landmark_job = worker("landmarks").submit(self._add_landmarks, frame.rgb_hw3.copy(),
                                                                np.array(frame.K_33), T.copy())
         st.predicted += 1
         for k, v in t.items():

@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Optional, Sequence
 
@@ -49,6 +48,7 @@ import open3d as o3d
 from .geometry import backproject_depth, invert_T
 from .map_file import utc_now
 from .tsdf_map import TsdfConfig, TsdfMap
+from .workers import worker
 
 _reg = o3d.pipelines.registration
 
@@ -558,7 +558,9 @@ class RevisitAligner(AlignerProgress):
                 self.reloc.seed + 1000 * len(self.attempts))
         if not self.background:
             return apply(compute(snap, *args))
-        self._job = (_aligner_worker().submit(compute, snap, *args), apply)
+        # one attempt at a time per process: each pins Open3D to one thread for its RANSAC
+        # (`_deterministic_ransac`)
+        self._job = (worker("relocalise").submit(compute, snap, *args), apply)
         return None
 
     def _collect(self, wait: bool) -> Optional[Alignment]:
@@ -654,18 +656,6 @@ class RevisitAligner(AlignerProgress):
             self._next_at = max(c.keyframes + cfg.retry_after_keyframes, self.keyframes_seen + 1)
         self.attempts.append(c)
         return c
-
-
-_WORKER: Optional[ThreadPoolExecutor] = None
-
-
-def _aligner_worker() -> ThreadPoolExecutor:
-    """The one thread background attempts run in (one at a time per process: each pins
-    Open3D to one thread for its RANSAC, see `_deterministic_ransac`)."""
-    global _WORKER
-    if _WORKER is None:
-        _WORKER = ThreadPoolExecutor(1, thread_name_prefix="relocalise")
-    return _WORKER
 
 
 # ---------------------------------------------------------------- metadata

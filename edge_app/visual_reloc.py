@@ -31,7 +31,6 @@ from __future__ import annotations
 import hashlib
 import io
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -42,6 +41,7 @@ import numpy as np
 from .frame import scale_K
 from .geometry import invert_T, transform_points
 from .relocalise import AlignerProgress, Alignment, alignment_error
+from .workers import worker
 
 LANDMARKS_FILE = "landmarks.npz"
 LANDMARKS_FORMAT = "edge-app-landmarks"
@@ -407,7 +407,7 @@ class VisualAligner(AlignerProgress):
         a.keyframes = self.keyframes_seen
         self.attempts.append(a)
         if check is not None:           # the verdict waits for the stored map's check
-            self._check = (a, _check_worker().submit(self._timed_check, a.map_T_session, list(self.frames)))
+            self._check = (a, worker("visual-check").submit(self._timed_check, a.map_T_session, list(self.frames)))
             return a
         self._conclude(a)
         return a
@@ -573,18 +573,6 @@ class VisualAligner(AlignerProgress):
                    if self.stored_map is not None else "")
         a.reason = (f"accepted: {a.inliers} inliers from {a.agreeing_frames} keyframes, RMSE {a.reproj_rmse_px:.2f} "
                     f"px{checked}" if not why else "; ".join(why))
-
-
-_CHECK_WORKER: Optional[ThreadPoolExecutor] = None
-
-
-def _check_worker() -> ThreadPoolExecutor:
-    """The thread background surface checks run in (not the geometric attempts' worker:
-    a check must not queue behind an attempt of several seconds)."""
-    global _CHECK_WORKER
-    if _CHECK_WORKER is None:
-        _CHECK_WORKER = ThreadPoolExecutor(1, thread_name_prefix="visual-check")
-    return _CHECK_WORKER
 
 
 class FirstAccepted:

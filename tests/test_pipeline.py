@@ -154,7 +154,7 @@ def test_keyframes_kept_before_the_alignment_are_predicted_again_between_keyfram
     assert log_line[at] == (True, n, 0)                                 # in line: all at once
     assert not log[at + 1][0]
     assert any(is_kf and due for (_, _, due), (is_kf, _, _) in zip(log[at:], log[at + 1:])), log
-    for (was_kf, done, due), (is_kf, done_next, due_next) in zip(log[at:], log[at + 1:]):
+    for (_, done, due), (is_kf, done_next, due_next) in zip(log[at:], log[at + 1:]):
         assert done_next + due_next == n
         assert done_next == (done if is_kf or not due else done + 1), log
     assert pipe.repredicted == pipe_line.repredicted == n == len(pipe.revised) == len(pipe_line.revised)
