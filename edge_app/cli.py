@@ -604,10 +604,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")
     p.add_argument("--align-in-line", action="store_true",
-                   help="revisit: run the geometric relocalisation attempts and the visual check against the "
-                        "stored map in the pipeline's thread, so each lands at the keyframe that started it "
-                        "(reproducible replays; each attempt stalls the session, 13-15 s in the 7-Scenes "
-                        "revisit, a check 0.3-0.45 s); default: in the background, taking effect when done")
+                   help="revisit: run the geometric relocalisation attempts and the visual ones (landmarks, "
+                        "PnP, the check against the stored map) in the pipeline's thread, before the depth, so "
+                        "each lands at the keyframe that started it (reproducible replays; each geometric "
+                        "attempt stalls the session, 13-15 s in the 7-Scenes revisit, a visual check 0.3-0.45 "
+                        "s); default: in background threads, the visual ones after each keyframe's depth, "
+                        "taking effect when done")
     p.add_argument("--revise-in-line", action="store_true",
                    help="revisit: once aligned, predict the keyframes kept from before the alignment again all in "
                         "the keyframe that brought it (0.6-1.1 s there in the 7-Scenes revisit); default: one in "

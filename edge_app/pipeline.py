@@ -24,6 +24,7 @@ Poses `world_T_cam` (metres, OpenCV axes). Frames without a valid pose are skipp
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
@@ -39,8 +40,8 @@ MODES = ("incremental", "revisit", "offline", "no-hint")
 HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIGN.md §3); revisit and
                                 # offline hint from a whole earlier pass, like the training's full-TSDF hints
 REVISIT_CONFLICT_DECAY = 0.5    # revisit: stored weight x this where a new observation disagrees
-STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "landmarks", "relocalise", "marker",
-          "revise", "save")
+STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "landmarks", "visual", "relocalise",
+          "marker", "revise", "save")
 
 
 @dataclass
@@ -138,12 +139,12 @@ class DepthPipeline:
         self.marker_alignment: Optional[dict] = None
         # optional `visual_reloc.LandmarkBuilder`: every keyframe's features are triangulated
         # into the session's landmarks (stage "landmarks") and, before an alignment, handed
-        # to the aligner; once nothing waits for them they are made in the background after
-        # the keyframe's depth (`landmarks_alongside=False`: in line after it, the baseline that
-        # `bench pipeline` compares with; see `wait_landmarks`)
+        # to the aligner (stage "visual"), in the background after the keyframe's depth
+        # (`landmarks_alongside=False`: in line before it, the baseline that `bench pipeline`
+        # compares with, and reproducible replays; see `_submit_landmarks`)
         self.landmarks = landmarks
         self.landmarks_alongside = landmarks_alongside
-        self._landmark_job = None           # the last keyframe's landmarks while they are being made
+        self._landmark_jobs: deque = deque()    # Futures, in the order submitted (and run: one worker)
 
     @property
     def revisions_due(self) -> int:
@@ -151,19 +152,34 @@ class DepthPipeline:
         return len(self._to_revise)
 
     def wait_landmarks(self) -> None:
-        """Wait for the landmarks being made in the background (re-raising their error) and
-        record their time; call before reading `landmarks`. Once nothing waits for them, a
-        keyframe's landmarks are made in the background after its depth is out, while the next
-        frames come in, and joined when the next keyframe's are handed over, after that
-        keyframe's depth: a live pipeline makes them while it would wait for frames (`bench
-        pipeline --realtime`)."""
-        job, self._landmark_job = self._landmark_job, None
-        if job is not None:
-            self.stats.add_time("landmarks", job.result()[0])
+        """Wait for the landmarks being made in the background (re-raising their error), record
+        their time, and settle a visual alignment accepted on them; call before reading
+        `landmarks`. Once a keyframe's depth is fused, its landmarks (and before an alignment,
+        the visual aligner's attempt on them) are made in a worker thread while the next frames
+        come in; each frame collects the jobs that have ended (`_collect_landmarks`)."""
+        self._collect_landmarks(block=True)
+
+    def _collect_landmarks(self, block: bool, keep: int = 0) -> None:
+        """Join the landmark jobs that have ended (`block`: all but the newest `keep`), in
+        order; a visual alignment accepted in them takes effect here, in this thread."""
+        jobs = self._landmark_jobs
+        while len(jobs) > keep and (block or jobs[0].done()):
+            lm_ms, visual_ms = jobs.popleft().result()
+            self.stats.add_time("landmarks", lm_ms)
+            if visual_ms is not None:
+                self.stats.add_time("visual", visual_ms)
+        self._settle_if_accepted()
+
+    def _settle_if_accepted(self) -> None:
+        """An aligner accepted outside `_align` (a visual attempt, maybe in the landmark worker)."""
+        if self.map_T_session is None and self.aligner is not None and self.aligner.accepted is not None:
+            self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "visual")
 
     def process(self, frame: Frame) -> Optional[Keyframe]:
         st = self.stats
         st.frames += 1
+        if self._landmark_jobs:
+            self._collect_landmarks(block=False)
         if not frame.has_valid_pose:
             st.no_pose += 1
             before = self.buffer.cleared
@@ -199,10 +215,10 @@ class DepthPipeline:
         t["keyframe"] += (time.perf_counter() - t0) * 1000
         background = False
         if self.landmarks is not None:          # every keyframe, also one without sources yet
-            if self.map_T_session is None or not self.landmarks_alongside:   # an aligner may accept on them
+            if not self.landmarks_alongside:
                 self.wait_landmarks()           # the previous keyframe's first, so they are added in order
                 self._observe_features(frame, T, t)
-            else:                               # nothing waits for them: after this keyframe's depth
+            else:                               # after this keyframe's depth
                 background = True
         try:
             if not sources:
@@ -216,12 +232,7 @@ class DepthPipeline:
             self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))
         finally:
             if background:                      # made while the next frames come in
-                self.wait_landmarks()           # the previous keyframe's: at most one job at a time
-                # copies: the caller may reuse the frame's buffers once `process` returns
-                # ORB and matching release the GIL: the landmarks are made while the next frames
-                # come in instead of holding up this keyframe's depth (`bench pipeline` measures it)
-                self._landmark_job = worker("landmarks").submit(self._add_landmarks, frame.rgb_hw3.copy(),
-                                                               np.array(frame.K_33), T.copy())
+                self._submit_landmarks(frame, T)
         st.predicted += 1
         for k, v in t.items():
             if k != "encoder":
@@ -258,17 +269,38 @@ class DepthPipeline:
         self.tsdf.integrate(kf.depth_hw, kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
         t["fusion"] = (time.perf_counter() - t0) * 1000
 
+    def _submit_landmarks(self, frame: Frame, T: np.ndarray) -> None:
+        """The keyframe's landmarks, and before an alignment the visual aligner's attempt on
+        them, in the landmark worker. Why there: ORB, matching and the aligner's PnP and ray
+        casts release the GIL, so they run while the next frames come in instead of holding
+        up this keyframe's depth (before an alignment they took 30-100 ms per keyframe in the
+        7-Scenes revisit; `bench pipeline` measures the landmarks alone). A visual acceptance
+        then takes effect at the first frame after its job ends. At most 2 jobs wait."""
+        self._collect_landmarks(block=True, keep=1)
+        observe = self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe")
+        # copies: the caller may reuse the frame's buffers once `process` returns
+        self._landmark_jobs.append(worker("landmarks").submit(
+            self._make_landmarks, frame.rgb_hw3.copy(), np.array(frame.K_33), T.copy(), observe))
+
+    def _make_landmarks(self, rgb_hw3, K_33, T, observe: bool):
+        """(landmarks ms, visual attempt ms or None), in the landmark worker."""
+        lm_ms, features = self._add_landmarks(rgb_hw3, K_33, T)
+        if not observe or self.aligner.done:    # done: e.g. accepted in the job before this one
+            return lm_ms, None
+        t0 = time.perf_counter()
+        self.aligner.observe(features)
+        return lm_ms, (time.perf_counter() - t0) * 1000
+
     def _observe_features(self, frame: Frame, T: np.ndarray, t: dict) -> None:
-        """Triangulate the keyframe's features into the session's landmarks; before an
-        alignment, give them to the aligner (a visual aligner can accept here, so this very
+        """In line: triangulate the keyframe's features into the session's landmarks; before
+        an alignment, give them to the aligner (a visual aligner can accept here, so this very
         keyframe already gets the stored map's hint)."""
         t["landmarks"], features = self._add_landmarks(frame.rgb_hw3, frame.K_33, T)
         if self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe"):
             t0 = time.perf_counter()
             self.aligner.observe(features)
-            if self.aligner.accepted is not None:
-                self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "visual")
-            t["relocalise"] = (time.perf_counter() - t0) * 1000
+            self._settle_if_accepted()
+            t["visual"] = (time.perf_counter() - t0) * 1000
 
     def _add_landmarks(self, rgb_hw3: np.ndarray, K_33: np.ndarray, T: np.ndarray):
         """(ms, features): the keyframe's features triangulated into the session's landmarks."""
@@ -313,6 +345,8 @@ class DepthPipeline:
             self.map_T_session = np.asarray(map_T_session, np.float64)
             self.aligned_at_keyframe = len(self.pending)
             self.aligned_by = by
+            if by == "marker" and self.aligner is not None and hasattr(self.aligner, "cancel"):
+                self.aligner.cancel()           # their work in flight stops
         else:
             self.relocalisation_failed = True
             self.tsdf = TsdfMap(self.tsdf.config)

@@ -235,23 +235,29 @@ def _features(pc: o3d.geometry.PointCloud, cfg: RelocConfig):
     return down, fpfh
 
 
-def _deterministic_ransac(src, dst, src_f, dst_f, dist_m: float, cfg: RelocConfig, seed: int):
-    """Open3D's feature-matching RANSAC, seeded and on one thread: on several TBB threads the
-    draws from Open3D's shared generator interleave (and the early stop depends on timing),
-    so one seed gave different transforms from run to run."""
+def _ransac_one_thread(src, dst, src_f, dst_f, dist_m: float, cfg: RelocConfig, seed: int) -> np.ndarray:
+    """Open3D's feature-matching RANSAC, seeded; reproducible only with Open3D on one thread:
+    on several TBB threads the draws from Open3D's shared generator interleave (and the early
+    stop depends on timing), so one seed gave different transforms from run to run."""
     checkers = [_reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.ransac_edge_length),
                 _reg.CorrespondenceCheckerBasedOnDistance(dist_m)]
     criteria = _reg.RANSACConvergenceCriteria(cfg.ransac_max_iterations, cfg.ransac_confidence)
+    o3d.utility.random.seed(int(seed))
+    r = _reg.registration_ransac_based_on_feature_matching(
+        src, dst, src_f, dst_f, False, dist_m, _reg.TransformationEstimationPointToPoint(False),
+        cfg.ransac_n, checkers, criteria)
+    return np.asarray(r.transformation)
+
+
+def _deterministic_ransac(src, dst, src_f, dst_f, dist_m: float, cfg: RelocConfig, seed: int) -> np.ndarray:
+    """`_ransac_one_thread` in this process (no worker process): Open3D is held to one thread
+    meanwhile, for the whole process."""
     prev = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(1)
     try:
-        o3d.utility.random.seed(int(seed))
-        r = _reg.registration_ransac_based_on_feature_matching(
-            src, dst, src_f, dst_f, False, dist_m, _reg.TransformationEstimationPointToPoint(False),
-            cfg.ransac_n, checkers, criteria)
+        return _ransac_one_thread(src, dst, src_f, dst_f, dist_m, cfg, seed)
     finally:
         o3d.utility.set_max_threads(prev)
-    return np.asarray(r.transformation)
 
 
 def _rotation_deg(R_33: np.ndarray) -> float:
@@ -279,12 +285,17 @@ def alignment_error(map_T_session_est: np.ndarray, map_T_session_true: np.ndarra
 
 # ---------------------------------------------------------------- relocaliser
 class Relocaliser:
-    """Aligns session clouds to one stored map. The map's ICP pyramid and FPFH features are
-    computed once here (0.2-0.5 s for a room on 2 cores)."""
+    """Aligns session clouds to one stored map. The map's ICP pyramid is computed once here,
+    its FPFH features once in the RANSAC worker process (`edge_app.ransac_worker`; 1.7 s
+    for the 7-Scenes kitchen in this thread before, 0.7 s of it the features)."""
 
-    def __init__(self, stored_map, config: RelocConfig = RelocConfig(), seed: int = 0):
+    def __init__(self, stored_map, config: RelocConfig = RelocConfig(), seed: int = 0,
+                 ransac_process: bool = True):
         """`stored_map`: the location's TsdfMap (its world frame), or a PointCloud of its
-        surface with normals (then no visibility check: cloud-only thresholds apply)."""
+        surface with normals (then no visibility check: cloud-only thresholds apply).
+        `ransac_process`: RANSAC in a child process (stopped at once when an attempt is no
+        longer needed); False, or if the process cannot start or dies: in the calling
+        thread, with the same results."""
         self.config = config
         self.seed = int(seed)
         self.tsdf_map = stored_map if isinstance(stored_map, TsdfMap) else None
@@ -296,7 +307,50 @@ class Relocaliser:
         self.map_pc = pc
         self._map_levels = {s: _canonical(pc.voxel_down_sample(s / 2)) for s in config.icp_scales_m}
         self._map_eval = self._map_levels[min(config.icp_scales_m)]
-        self._map_down, self._map_fpfh = _features(pc, config)
+        self._map_features = None       # (downsampled cloud, FPFH) for RANSAC in this thread
+        self.ransac_worker = None
+        self.ransac_fallback: Optional[str] = None   # why RANSAC runs in this thread, if it does
+        self._use_process = ransac_process
+        if ransac_process:
+            self._start_worker()
+
+    def _start_worker(self) -> None:
+        from .ransac_worker import RansacWorker, RansacWorkerError
+        try:
+            self.ransac_worker = RansacWorker(np.asarray(self.map_pc.points), np.asarray(self.map_pc.normals),
+                                              self.config)
+        except (OSError, RansacWorkerError) as e:
+            self._fall_back(f"the RANSAC worker process did not start: {e}")
+
+    def close(self) -> None:
+        """Stop the RANSAC worker process now (a later attempt starts another)."""
+        if self.ransac_worker is not None:
+            self.ransac_worker.close()
+
+    def _fall_back(self, why: str) -> None:
+        import warnings
+        warnings.warn(f"relocalisation: {why}; RANSAC runs in the relocalising thread", RuntimeWarning)
+        self.ransac_fallback = why
+        self.ransac_worker = None
+
+    def _ransac(self, src_down, src_fpfh, dist_m: float, seed: int,
+                stop: Optional[Callable[[], bool]]) -> Optional[np.ndarray]:
+        """map_T_session from one seeded RANSAC run; None if `stop()` turned true meanwhile."""
+        if self._use_process and self.ransac_fallback is None and self.ransac_worker.closed:
+            self._start_worker()            # stopped (`close`, or an attempt asked to stop)
+        if self.ransac_worker is not None:
+            from .ransac_worker import RansacWorkerError
+            try:
+                return self.ransac_worker.ransac(np.asarray(src_down.points), np.asarray(src_fpfh.data),
+                                                 dist_m, seed, stop)
+            except RansacWorkerError as e:
+                if (stop is not None and stop()) or self.ransac_worker.closed:     # stopped, not died
+                    return None
+                self._fall_back(str(e))
+        if self._map_features is None:
+            self._map_features = _features(self.map_pc, self.config)
+        map_down, map_fpfh = self._map_features
+        return _deterministic_ransac(src_down, map_down, src_fpfh, map_fpfh, dist_m, self.config, seed)
 
     @property
     def retry_after_keyframes(self) -> int:
@@ -423,8 +477,8 @@ class Relocaliser:
         for k in range(max(1, cfg.ransac_restarts)):
             if stop is not None and stop():
                 break
-            T = _deterministic_ransac(src_down, self._map_down, src_fpfh, self._map_fpfh, dist, cfg, base_seed + k)
-            if stop is not None and stop():
+            T = self._ransac(src_down, src_fpfh, dist, base_seed + k, stop)
+            if T is None or (stop is not None and stop()):
                 break
             T = self.refine(session_pc, T)
             cand = Alignment(False, "", map_T_session=T, n_session_points=n, session_extent_m=extent)

@@ -98,11 +98,12 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     `landmarks` (streaming modes with a location): triangulate the keyframes' image features
     into landmarks stored next to the map (`edge_app.visual_reloc`); a revisit is then
     relocalised from them as well as from geometry, whichever accepts first.
-    `align_in_line`: run the geometric alignment attempts, and the visual aligner's check against
-    the stored map, in the pipeline's thread, so that each lands at the keyframe that started it
-    (reproducible replays; a live session stalls while an attempt runs, 13-15 s each in the
-    7-Scenes revisit, 0.3-0.45 s for the check). Default: in background threads, taking effect
-    when done (a visual check: at the next keyframe).
+    `align_in_line`: run the geometric alignment attempts, and the landmarks with the visual
+    aligner's attempts on them, in the pipeline's thread, so that each lands at the keyframe that
+    started it (reproducible replays; a live session stalls while an attempt runs, 13-15 s each
+    in the 7-Scenes revisit, 0.3-0.45 s for a visual check against the stored map). Default: in
+    background threads, taking effect when done (the visual ones start after each keyframe's
+    depth and land at the first frame after they end).
     `revise_in_line`: once a revisit is aligned, predict all the keyframes kept from before it
     again in the keyframe that brought the acceptance (0.6-1.1 s there in the 7-Scenes revisit).
     Default: one in each following frame that is not a keyframe.
@@ -166,7 +167,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 on_keyframe(kf)
         extra = {"pass1": p1.stats.summary()}
     else:
-        tsdf = aligner = anchor = None
+        tsdf = aligner = anchor = reloc = None
         stored_markers: dict = {}
         if marker is not None:
             from .marker import MarkerAnchor
@@ -190,7 +191,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 from .visual_reloc import FirstAccepted, VisualAligner
                 t0 = time.perf_counter()
                 reloc = Relocaliser(tsdf)
-                visual = (VisualAligner(stored_lm, stored_map=tsdf, background=not align_in_line)
+                # its check runs where its attempts do (the pipeline's landmark worker by default)
+                visual = (VisualAligner(stored_lm, stored_map=tsdf)
                           if stored_lm is not None and len(stored_lm) else None)
                 aligner = FirstAccepted(visual, RevisitAligner(reloc, background=not align_in_line))
                 log(f"revisit: relocalising against {location!r} ({tsdf.num_blocks} blocks, "
@@ -198,7 +200,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                     f"{time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
         pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
                              stored_markers=stored_markers if relocalise else None, landmarks=builder,
-                             revise_in_line=revise_in_line)
+                             landmarks_alongside=not align_in_line, revise_in_line=revise_in_line)
         reloc_wall_s = None
 
         def drain(at_end: bool = False) -> None:
@@ -213,6 +215,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                     and not (at_end and pipe.relocalisation_failed)):
                 reloc_wall_s = time.perf_counter() - t_start
                 log(_reloc_line(pipe, reloc_wall_s))
+                if reloc is not None:
+                    reloc.close()       # its RANSAC process: no attempt is needed any more
 
         t_save = time.perf_counter()
         extra = {}
@@ -239,6 +243,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             extra["interrupted"] = True
         pipe.finish()
         drain(at_end=True)
+        if reloc is not None:
+            reloc.close()
         if aligner is not None:
             extra["relocalisation"] = _reloc_summary(pipe, aligner, reloc_wall_s)
             if pipe.relocalisation_failed:

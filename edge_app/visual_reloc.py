@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +42,6 @@ import numpy as np
 from .frame import scale_K
 from .geometry import invert_T, transform_points
 from .relocalise import AlignerProgress, Alignment, alignment_error
-from .workers import worker
 
 LANDMARKS_FILE = "landmarks.npz"
 LANDMARKS_FORMAT = "edge-app-landmarks"
@@ -316,38 +316,25 @@ class VisualAligner(AlignerProgress):
 
     by = "visual"          # what `FirstAccepted.accepted_by` reports when this one accepts
 
-    def __init__(self, landmarks: Landmarks, config: VisualConfig = VisualConfig(), stored_map=None,
-                 background: bool = False):
+    def __init__(self, landmarks: Landmarks, config: VisualConfig = VisualConfig(), stored_map=None):
         """`stored_map`: the location's `TsdfMap` (same world frame as `landmarks`); a
         transform the landmarks agree on is then also checked against its surfaces (see
-        VisualConfig). None: landmarks alone decide. `background`: that check (6-10 ray
-        casts, 0.3-0.45 s on the 7-Scenes revisit) runs in a worker thread on the frames of
-        its attempt, and its verdict takes effect at the next `observe` (or `finish`), one
-        keyframe later than in line; the attempts and verdicts are the same."""
+        VisualConfig; 6-10 ray casts, 0.3-0.45 s on the 7-Scenes revisit: the pipeline calls
+        `observe` in its landmark worker, after the keyframe's depth). None: landmarks alone
+        decide."""
         self.lm = landmarks
         self.config = config
         self.stored_map = stored_map
-        self.background = background
         self.frames: list[_FrameMatches] = []
         self.attempts: list[Alignment] = []
         self.accepted: Optional[Alignment] = None
         self.keyframes_seen = 0
         self.gave_up = False
-        self._check = None              # (attempt, its verdict's future) while a check runs in the background
         self._cancelled = False
 
     def add_keyframe(self, depth_hw, K_33, session_T_cam) -> None:
         """A predicted keyframe's depth: not used (see `observe`)."""
         return None
-
-    @property
-    def in_flight(self) -> bool:
-        """A check against the stored map is running in the background."""
-        return self._check is not None
-
-    def finish(self) -> Optional[Alignment]:
-        """End of the session: wait for the check in flight and let its verdict take effect."""
-        return self._collect(next_keyframe=False)
 
     def cancel(self) -> None:
         """No alignment is needed any more (another aligner accepted): a verdict still to
@@ -388,11 +375,9 @@ class VisualAligner(AlignerProgress):
 
     def observe(self, features: FrameFeatures) -> Optional[Alignment]:
         """One keyframe's features (every keyframe, predicted or not). Returns this keyframe's
-        attempt, or once done the attempt whose background verdict took effect here (None if
-        there was none)."""
-        collected = self._collect(next_keyframe=True)
+        attempt (None once done)."""
         if self.done:
-            return collected
+            return None
         cfg = self.config
         t0 = time.perf_counter()
         self.keyframes_seen += 1
@@ -402,40 +387,19 @@ class VisualAligner(AlignerProgress):
                            sample_uv=features.sample_uv_n2, sample_z=features.sample_z_n)
         fm.candidate = self._frame_candidate(fm)
         self.frames = (self.frames + [fm])[-cfg.max_frames:]
-        a, check = self._attempt(fm)
+        a = self._attempt(fm)
         a.time_s = time.perf_counter() - t0
         a.keyframes = self.keyframes_seen
         self.attempts.append(a)
-        if check is not None:           # the verdict waits for the stored map's check
-            self._check = (a, worker("visual-check").submit(self._timed_check, a.map_T_session, list(self.frames)))
-            return a
-        self._conclude(a)
-        return a
-
-    def _timed_check(self, map_T_session: np.ndarray, frames) -> tuple:
-        t0 = time.perf_counter()
-        return self.surface_check(map_T_session, frames), time.perf_counter() - t0
-
-    def _collect(self, next_keyframe: bool) -> Optional[Alignment]:
-        """The verdict of the check in flight (waited for; it usually ended while the
-        keyframe's depth was predicted), applied as it would have been in line; it takes
-        effect at the keyframe being observed (`next_keyframe`) or at the end."""
-        if self._check is None:
-            return None
-        (a, future), self._check = self._check, None
-        surface, check_s = future.result()
-        a.time_s += check_s
-        a.ready_keyframes = self.keyframes_seen + int(next_keyframe)
-        self._judge(a, [], surface)
-        if self._cancelled:
-            a.accepted = False
-            a.reason = "stopped: no alignment needed any more (it would have been: " + a.reason + ")"
-            return a
         self._conclude(a)
         return a
 
     def _conclude(self, a: Alignment) -> None:
         cfg = self.config
+        if self._cancelled:         # also when another thread cancelled it during this attempt
+            a.accepted = False
+            a.reason = "stopped: no alignment needed any more (it would have been: " + a.reason + ")"
+            return
         if a.accepted:
             a.confirmed = True
             self.accepted = a
@@ -503,14 +467,13 @@ class VisualAligner(AlignerProgress):
                 break
         return T
 
-    def _attempt(self, newest: _FrameMatches) -> tuple[Alignment, Optional[str]]:
-        """(attempt, "check"): the attempt from the landmarks, judged unless it still needs
-        the stored map's check and that runs in the background (then "check")."""
+    def _attempt(self, newest: _FrameMatches) -> Alignment:
+        """The attempt from the landmarks, judged (with the stored map's check where they agree)."""
         cfg = self.config
         cands = [fm.candidate for fm in self.frames if fm.candidate is not None]
         if not cands:
             return Alignment(False, f"no keyframe has {cfg.min_frame_inliers} PnP inliers among its "
-                                    f"{len(newest.X_n3)} landmark matches yet", kind="visual"), None
+                                    f"{len(newest.X_n3)} landmark matches yet", kind="visual")
         best, best_n = None, -1
         for c in cands:
             res = self._residuals(invert_T(c), self.frames)
@@ -545,14 +508,8 @@ class VisualAligner(AlignerProgress):
         if n_in and thickness < cfg.min_inlier_thickness_m:
             why.append(f"the supporting landmarks lie on one surface ({thickness * 100:.1f} cm off their plane "
                        f"< {cfg.min_inlier_thickness_m * 100:.0f} cm: a repeated texture can do that)")
-        if not why and self.stored_map is not None:
-            if self.background:
-                a.reason = "waiting for the check against the stored map"
-                return a, "check"
-            self._judge(a, why, self.surface_check(a.map_T_session))
-        else:
-            self._judge(a, why, None)
-        return a, None
+        self._judge(a, why, self.surface_check(a.map_T_session) if not why and self.stored_map is not None else None)
+        return a
 
     def _judge(self, a: Alignment, why: list, surface) -> None:
         """The verdict and its reason, from the landmarks' refusals `why` and the stored
@@ -585,6 +542,9 @@ class FirstAccepted:
             raise ValueError("FirstAccepted needs at least one aligner")
         self.accepted: Optional[Alignment] = None
         self.accepted_by: Optional[str] = None     # "visual" or "geometry"
+        # `observe` may be called from another thread than `add_keyframe` (the pipeline's
+        # landmark worker): the first acceptance and the cancelling of the others are atomic
+        self._lock = threading.Lock()
 
     @property
     def gave_up(self) -> bool:
@@ -619,11 +579,19 @@ class FirstAccepted:
         return last
 
     def _check(self, a) -> None:
-        if self.accepted is None and a.accepted is not None:
-            self.accepted, self.accepted_by = a.accepted, getattr(a, "by", "geometry")
-            for other in self.aligners:         # what the others still compute is not needed
-                if other is not a and hasattr(other, "cancel"):
-                    other.cancel()
+        with self._lock:
+            if self.accepted is None and a.accepted is not None:
+                self.accepted_by = getattr(a, "by", "geometry")
+                self.accepted = a.accepted          # last: a reader that sees it sees accepted_by
+                for other in self.aligners:         # what the others still compute is not needed
+                    if other is not a and hasattr(other, "cancel"):
+                        other.cancel()
+
+    def cancel(self) -> None:
+        """No alignment is needed any more (e.g. a marker aligned the session)."""
+        for a in self.aligners:
+            if hasattr(a, "cancel"):
+                a.cancel()
 
     def finish(self) -> None:
         """End of the session: each aligner's work in flight is waited for (and may accept)."""

@@ -1,6 +1,6 @@
-"""Named background threads: one per kind of job (landmarks, geometric relocalisation, the
-visual check against the stored map), so that jobs of a kind run one at a time and in order,
-and never queue behind a job of another kind (a geometric attempt takes seconds)."""
+"""Named background threads: one per kind of job (landmarks with the visual aligner's attempts
+on them, geometric relocalisation), so that jobs of a kind run one at a time and in order, and
+never queue behind a job of another kind (a geometric attempt takes seconds)."""
 from __future__ import annotations
 
 import functools

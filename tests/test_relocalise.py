@@ -106,6 +106,57 @@ def test_deterministic_and_cloud_only(kitchen):
     assert et <= MAX_T_M and er <= MAX_R_DEG
 
 
+def test_ransac_in_the_worker_process_gives_the_results_of_ransac_in_the_thread(kitchen):
+    """RANSAC runs in a child process by default (`edge_app.ransac_worker`): its transforms
+    are exactly those of RANSAC in the calling thread, and so are the attempt's verdict and,
+    up to the ICP's multi-threaded sums, its transform."""
+    from edge_app.relocalise import _canonical, _features
+    T = _transforms(1, kitchen["up"], seed=11)[0]
+    proc = kitchen["reloc"]
+    thread = Relocaliser(proc.tsdf_map, ransac_process=False)
+    assert proc.ransac_worker is not None and proc.ransac_worker.alive and thread.ransac_worker is None
+    sd, sK, sP = kitchen["session"]
+    src_down, src_fpfh = _features(_canonical(session_cloud(sd, sK, [T @ P for P in sP])), proc.config)
+    for seed in (0, 1):
+        raw = [r._ransac(src_down, src_fpfh, 0.05, seed, None) for r in (proc, thread)]
+        assert np.array_equal(*raw), raw
+    a, _ = _attempt(proc, *kitchen["session"], T)
+    b, _ = _attempt(thread, *kitchen["session"], T)
+    assert a.accepted and b.accepted, (a.reason, b.reason)
+    np.testing.assert_allclose(a.map_T_session, b.map_T_session, rtol=0, atol=1e-6)
+    assert proc.ransac_fallback is None
+
+
+def test_an_attempt_asked_to_stop_during_ransac_stops_its_process(kitchen):
+    """`stop` is also asked while the child runs RANSAC: the child is killed there (not after
+    its run) and the attempt refused; the next attempt starts a new child and finds what an
+    uninterrupted one finds. A child that dies otherwise is reported (a RuntimeWarning
+    naming it) and RANSAC falls back to the calling thread, with the same result."""
+    T = _transforms(1, kitchen["up"], seed=12)[0]
+    reloc = Relocaliser(kitchen["reloc"].tsdf_map)
+    calls = []
+
+    def stop():         # false at the check before the first RANSAC run, true once it is running
+        calls.append(1)
+        return len(calls) > 2
+    sd, sK, sP = kitchen["session"]
+    pc = session_cloud(sd, sK, [T @ P for P in sP])
+    first = reloc.ransac_worker
+    a = reloc.try_align(pc, stop=stop)
+    assert not a.accepted and a.reason.startswith("stopped") and a.fitness == 0.0
+    assert not first.alive and first._proc.returncode is not None
+    b = reloc.try_align(session_cloud(sd, sK, [T @ P for P in sP]))
+    assert reloc.ransac_worker is not first and reloc.ransac_worker.alive and b.accepted, b.reason
+    ref = kitchen["reloc"].try_align(session_cloud(sd, sK, [T @ P for P in sP]))
+    np.testing.assert_allclose(b.map_T_session, ref.map_T_session, rtol=0, atol=1e-6)
+    reloc.ransac_worker._proc.kill()
+    reloc.ransac_worker._proc.wait()
+    with pytest.warns(RuntimeWarning, match="RANSAC worker process died"):
+        c = reloc.try_align(session_cloud(sd, sK, [T @ P for P in sP]))
+    assert reloc.ransac_worker is None and "died" in reloc.ransac_fallback
+    np.testing.assert_allclose(c.map_T_session, ref.map_T_session, rtol=0, atol=1e-6)
+
+
 def test_not_enough_seen_is_refused_cheaply(kitchen):
     sd, sK, sP = kitchen["session"]
     d = sd[0].copy()

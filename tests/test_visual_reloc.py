@@ -181,42 +181,68 @@ def test_surface_check_sees_a_wrong_transform_through_the_maps_shape(kitchen, ki
     assert agree_w < agree / 2 and not lo <= ratio_w <= hi, (agree_w, ratio_w)
 
 
-def test_the_stored_maps_check_in_the_background_gives_the_verdicts_of_the_check_in_line(kitchen, kitchen_map):
-    """`background=True`: the check against the stored map runs in a worker; its verdict
-    takes effect at the next keyframe (or at `finish`), and the attempts, verdicts and
-    transforms are those of the check in line. Cancelled while it runs: recorded, not accepted."""
-    b = LandmarkBuilder()
-    feats = [b.add_keyframe(f.rgb_hw3, f.K_33, f.world_T_cam) for f in _keyframes(kitchen["revisit"])[:6]]
-    line = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map)
-    for x in feats:
-        line.observe(x)
-        if line.done:
-            break
-    assert line.accepted is not None, [a.reason for a in line.attempts]
-    k = line.accepted.keyframes
-    assert k < len(feats) and line.accepted.ready_keyframes == 0
-    bg = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map, background=True)
-    for x in feats[:k]:
-        bg.observe(x)
-    assert bg.in_flight and bg.accepted is None and bg.attempts[-1].reason.startswith("waiting")
-    assert bg.observe(feats[k]) is bg.accepted and bg.accepted is not None and not bg.in_flight
-    assert bg.accepted.ready_keyframes == k + 1 and bg.keyframes_seen == k      # the k+1-th was not used
-    assert [(a.accepted, a.reason, a.keyframes) for a in bg.attempts] == \
-        [(a.accepted, a.reason, a.keyframes) for a in line.attempts]
-    for a, c in zip(bg.attempts, line.attempts):
+def test_visual_attempts_in_the_landmark_worker_give_the_verdicts_of_the_attempts_in_line(kitchen, seven_scenes_path):
+    """The pipeline's default (`landmarks_alongside`): before an alignment, each keyframe's
+    landmarks and the visual aligner's attempt on them (with its check against the stored map)
+    run in the landmark worker after the keyframe's depth, not in the pipeline's thread. The
+    attempts, verdicts and transforms are those of the attempts in line before the depth;
+    the acceptance takes effect in the pipeline's thread when its job has ended, at the same
+    keyframe as in line or later, and the keyframes before it are predicted again."""
+    import threading
+    from edge_app.bench_reloc import build_map, load_views
+    from edge_app.depth_model import DepthModel
+    from edge_app.eval_revisit import moved_frames
+    from edge_app.pipeline import DepthPipeline
+
+    class Recording(VisualAligner):
+        def observe(self, features):
+            self.threads.append(threading.current_thread())
+            return super().observe(features)
+    model = DepthModel(threads=2)
+    S = random_session_T(np.random.default_rng(5), kitchen["up"])
+    frames = moved_frames(kitchen["revisit"][:80], S)
+    runs = {}
+    for alongside in (False, True):
+        stored = build_map(*load_views(open_sequence(seven_scenes_path), range(0, 100, 2)))
+        visual = Recording(kitchen["landmarks"], stored_map=stored)
+        visual.threads = []
+        pipe = DepthPipeline(model, "revisit", tsdf=stored, aligner=FirstAccepted(visual), landmarks=LandmarkBuilder(),
+                             landmarks_alongside=alongside)
+        for f in frames:
+            pipe.process(f)
+        pipe.finish()
+        runs[alongside] = pipe, visual
+    (line, vl), (bg, vb) = runs[False], runs[True]
+    assert line.aligned_by == bg.aligned_by == "visual", [a.reason for a in vb.attempts]
+    assert set(vl.threads) == {threading.main_thread()}
+    assert vb.threads and threading.main_thread() not in vb.threads
+    assert [(a.accepted, a.reason, a.keyframes) for a in vb.attempts] == \
+        [(a.accepted, a.reason, a.keyframes) for a in vl.attempts]
+    for a, c in zip(vb.attempts, vl.attempts):
         np.testing.assert_allclose(a.map_T_session, c.map_T_session, atol=1e-9)
         assert (a.surface_ratio, a.surface_samples) == (c.surface_ratio, c.surface_samples)
-    at_end = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map, background=True)
-    for x in feats[:k]:
-        at_end.observe(x)
-    at_end.finish()
-    assert at_end.accepted is not None and at_end.accepted.ready_keyframes == k
-    stopped = VisualAligner(kitchen["landmarks"], stored_map=kitchen_map, background=True)
-    for x in feats[:k]:
-        stopped.observe(x)
-    stopped.cancel()
-    stopped.finish()
-    assert stopped.accepted is None and stopped.gave_up and stopped.attempts[-1].reason.startswith("stopped")
+    assert bg.aligned_at_keyframe >= line.aligned_at_keyframe
+    assert bg.repredicted == bg.aligned_at_keyframe and line.repredicted == line.aligned_at_keyframe
+    np.testing.assert_allclose(bg.map_T_session, line.map_T_session, atol=1e-9)
+    assert bg.stats.summary()["stages_ms"]["visual"]["n"] == len(vb.threads) == len(vb.attempts)
+
+
+def test_a_visual_attempt_cancelled_while_it_runs_is_recorded_not_accepted(kitchen, kitchen_map):
+    """Another aligner accepts (and cancels this one) from another thread while an attempt
+    that would accept is being checked: it is recorded as stopped, and nothing more is made."""
+    class CancelledDuringCheck(VisualAligner):
+        def surface_check(self, *a, **k):
+            self.cancel()
+            return super().surface_check(*a, **k)
+    al = CancelledDuringCheck(kitchen["landmarks"], stored_map=kitchen_map)
+    b = LandmarkBuilder()
+    feats = [b.add_keyframe(f.rgb_hw3, f.K_33, f.world_T_cam) for f in _keyframes(kitchen["revisit"])[:6]]
+    for x in feats:
+        al.observe(x)
+    assert al.accepted is None and al.gave_up
+    last = al.attempts[-1]
+    assert last.reason.startswith("stopped: no alignment needed any more (it would have been: accepted"), last.reason
+    assert al.observe(feats[-1]) is None and len(al.attempts) == al.keyframes_seen
 
 
 def test_first_accepted_takes_the_visual_alignment_and_reports_the_method(kitchen):
@@ -260,11 +286,13 @@ def test_joint_refinement_recovers_a_perturbed_transform():
 def test_revisit_session_relocalises_from_landmarks_end_to_end(kitchen, tmp_path):
     """run_session: a first visit (frames 0-99, incremental, shipped model) stores the map and
     its landmarks; the moved revisit (frames 100-199) is aligned by them within 5 cm / 2 deg
-    at its second predicted keyframe (the check against the stored map that accepts at the
-    first runs in the background; that keyframe is predicted again with the stored map's
-    hint), records the alignment with its method in the map
-    header, adds its landmarks and gets hints (the Abs Rel against the aligned revisit is
-    `eval revisit`'s measurement: 10/10 within 1.1 %)."""
+    at its second or third predicted keyframe (the attempt on the first one's landmarks,
+    with its check against the stored map, runs in the landmark worker after that keyframe's
+    depth and lands when it ends: on this replay's back-to-back frames after the second
+    keyframe or before it, as the machine allows; the keyframes before are predicted again
+    with the stored map's hint), records the alignment with its method in the map header,
+    adds its landmarks and gets hints (the Abs Rel against the aligned revisit is `eval
+    revisit`'s measurement: 10/10 within 1.1 %)."""
     from edge_app.depth_model import DepthModel
     from edge_app.eval_revisit import moved_frames
     from edge_app.map_store import MapStore
@@ -279,8 +307,12 @@ def test_revisit_session_relocalises_from_landmarks_end_to_end(kitchen, tmp_path
     r = run_session(moved_frames(kitchen["revisit"], S), model, "revisit", "kitchen", tmp_path / "b", store,
                     log=lambda *a: None)
     rel = r["relocalisation"]
-    assert rel["accepted"] and rel["method"] == "visual" and rel["keyframes_to_accept"] == 1
-    assert rel["repredicted_keyframes"] == 1
+    assert rel["accepted"] and rel["method"] == "visual" and rel["keyframes_to_accept"] in (1, 2)
+    assert rel["repredicted_keyframes"] == rel["keyframes_to_accept"]
+    first = next(a for a in rel["attempt_log"] if a["kind"] == "visual" and a["accepted"])
+    # the landmarks of the first predicted keyframe gave it (the revisit's first keyframe has
+    # no sources yet: observed, not predicted)
+    assert first["keyframes"] == 2
     assert rel["last_reason"] == next(a["reason"] for a in rel["attempt_log"] if a["accepted"] and a["kind"] == "visual")
     centres = np.array([(S @ f.world_T_cam)[:3, 3] for f in kitchen["revisit"]])
     e_m, e_deg = alignment_error(np.asarray(rel["map_T_session"]), invert_T(S), centres)
