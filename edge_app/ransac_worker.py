@@ -28,6 +28,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+
 class RansacWorkerError(RuntimeError):
     """The child process failed to start, died or sent an error."""
 
@@ -134,6 +135,9 @@ class RansacWorker:
 
 
 def _serve(conn: Connection) -> None:
+    import signal
+    # Ctrl-C at the terminal reaches this process too; the parent decides when it ends
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     import open3d as o3d
     from .relocalise import _cloud, _features, _ransac_one_thread
     o3d.utility.set_max_threads(1)           # this process only: RANSAC draws in a fixed order
@@ -144,16 +148,20 @@ def _serve(conn: Connection) -> None:
     while True:
         try:
             msg = conn.recv()
-        except EOFError:
+        except (EOFError, OSError):         # the parent closed its end or exited
             return
         try:
             _, pts, fpfh, dist_m, seed = msg
             src = _cloud(pts)
             f = o3d.pipelines.registration.Feature()
             f.data = fpfh
-            conn.send(("T", _ransac_one_thread(src, map_down, f, map_fpfh, dist_m, cfg, seed)))
+            reply = ("T", _ransac_one_thread(src, map_down, f, map_fpfh, dist_m, cfg, seed))
         except Exception as e:              # reported to the parent, which raises it
-            conn.send(("error", f"{type(e).__name__}: {e}"))
+            reply = ("error", f"{type(e).__name__}: {e}")
+        try:
+            conn.send(reply)
+        except OSError:                     # the parent is gone
+            return
 
 
 if __name__ == "__main__":
