@@ -141,7 +141,10 @@ def _serve(conn: Connection) -> None:
     import open3d as o3d
     from .relocalise import _cloud, _features, _ransac_one_thread
     o3d.utility.set_max_threads(1)           # this process only: RANSAC draws in a fixed order
-    kind, pts, normals, cfg = conn.recv()
+    try:
+        kind, pts, normals, cfg = conn.recv()
+    except (EOFError, OSError):             # closed before the map came (no attempt was needed)
+        return
     t0 = time.perf_counter()
     map_down, map_fpfh = _features(_cloud(pts, normals), cfg)
     conn.send(("ready", time.perf_counter() - t0))

@@ -25,8 +25,10 @@ Method (Open3D registration; deterministic for a given seed):
    requires an accepted alignment to be confirmed by an independent attempt a few keyframes
    later (self-similar rooms can fool one attempt).
 
-Threads: each RANSAC run sets `o3d.utility.set_max_threads(1)` (process-wide) for its
-duration and restores the previous value, for determinism.
+Processes: RANSAC runs in a child process (`edge_app.ransac_worker`) with Open3D on one
+thread, for determinism, which it can only set process-wide; a run no longer needed is killed
+there. Without the child (`ransac_process=False`, or it failed) each RANSAC run sets
+`o3d.utility.set_max_threads(1)` for the whole process for its duration.
 
 Thresholds: chosen from the distributions of correct and wrong alignments measured on the
 7-Scenes dev frames and synthetic rooms (`edge_app/bench_reloc.py` prints them; the values and
@@ -286,8 +288,8 @@ def alignment_error(map_T_session_est: np.ndarray, map_T_session_true: np.ndarra
 # ---------------------------------------------------------------- relocaliser
 class Relocaliser:
     """Aligns session clouds to one stored map. The map's ICP pyramid is computed once here,
-    its FPFH features once in the RANSAC worker process (`edge_app.ransac_worker`; 1.7 s
-    for the 7-Scenes kitchen in this thread before, 0.7 s of it the features)."""
+    its FPFH features once in the RANSAC worker process (`edge_app.ransac_worker`; here they
+    took 0.7-0.8 s of 1.6-1.7 s for the 7-Scenes kitchen)."""
 
     def __init__(self, stored_map, config: RelocConfig = RelocConfig(), seed: int = 0,
                  ransac_process: bool = True):

@@ -104,6 +104,7 @@ def test_revisit_aligned_by_the_stored_marker(marked, tmp_path):
     r = s["relocalisation"]
     assert r["accepted"] and r["method"] == "marker" and r["last_reason"] == "aligned by marker 7"
     assert r["keyframes_to_accept"] >= 2 and r["repredicted_keyframes"] == r["keyframes_to_accept"]
+    assert r["gave_up"]             # the visual and geometric aligners were cancelled at the marker's alignment
     assert len(list((tmp_path / "b" / "depth").glob("*.png"))) == s["predicted"]
     shift, rot = alignment_error(np.asarray(r["map_T_session"]), invert_T(SESSION_T_MAP),
                                  np.array([f.world_T_cam[:3, 3] for f in frames]))
