@@ -241,7 +241,10 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
             # stopping a live session is normal: keep what was fused (saved below)
             log(f"interrupted after {pipe.stats.frames} frames: saving the map and outputs")
             extra["interrupted"] = True
-        pipe.finish()
+        if extra.get("interrupted") and aligner is not None and aligner.in_flight:
+            _finish_cancellable(pipe, aligner, log)
+        else:
+            pipe.finish()
         drain(at_end=True)
         if reloc is not None:
             reloc.close()
@@ -325,6 +328,27 @@ def _reloc_reason(pipe: DepthPipeline, aligner) -> str:
     if pipe.aligned_by is not None:
         return aligner.accepted.reason
     return aligner.attempts[-1].reason if aligner.attempts else "no attempt (too few keyframes)"
+
+
+def _finish_cancellable(pipe: DepthPipeline, aligner, log) -> None:
+    """`pipe.finish()` after a Ctrl-C while an alignment attempt runs (it can take seconds, and
+    an alignment it accepts still saves the session into the stored map): a second Ctrl-C
+    drops the attempt instead of interrupting the save."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():    # signals reach only the main thread
+        pipe.finish()
+        return
+
+    def drop(signum, frame):
+        log("interrupted again: the alignment attempt in flight is dropped")
+        aligner.cancel()
+    prev = signal.signal(signal.SIGINT, drop)
+    try:
+        log("revisit: waiting for the alignment attempt in flight (Ctrl-C again to drop it)")
+        pipe.finish()
+    finally:
+        signal.signal(signal.SIGINT, prev)
 
 
 def _reloc_summary(pipe: DepthPipeline, aligner, wall_s) -> dict:

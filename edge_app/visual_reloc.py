@@ -566,6 +566,11 @@ class FirstAccepted:
     def keyframes_seen(self) -> int:
         return max(a.keyframes_seen for a in self.aligners)
 
+    @property
+    def in_flight(self) -> bool:
+        """An aligner's work runs in the background (`finish` waits for it)."""
+        return any(getattr(a, "in_flight", False) for a in self.aligners)
+
     def _each(self, call):
         last = None
         for a in self.aligners:

@@ -125,6 +125,37 @@ def test_revisit_aligned_by_a_background_attempt_that_ends_with_the_session(mode
     assert stored.frames_integrated == fused_before + len(kept)
 
 
+def test_a_second_ctrl_c_drops_the_alignment_attempt_in_flight_and_still_saves(model, revisit_room, tmp_path):
+    """`run` interrupted (Ctrl-C) while a geometric attempt runs in the background: it says it
+    waits for that attempt (an alignment would still save the session into the stored map), and
+    a second Ctrl-C drops the attempt instead of interrupting the save: the outputs and the
+    session's own mesh are written and the stored map is left as it was."""
+    import shutil
+    import signal
+    frames, store = revisit_room
+    maps = MapStore(tmp_path / "maps")
+    shutil.copytree(store.root / "room", maps.root / "room")
+    before = maps.info("room")
+
+    def interrupted():
+        yield from frames[20:]          # the attempt started at the 3rd keyframe is still running here
+        raise KeyboardInterrupt
+    lines = []
+
+    def log(msg):
+        lines.append(msg)
+        if msg.startswith("revisit: waiting for the alignment attempt in flight"):
+            signal.raise_signal(signal.SIGINT)      # the second Ctrl-C
+    s = run_session(interrupted(), model, "revisit", "room", tmp_path / "b", maps, landmarks=False, log=log)
+    assert s["interrupted"] and "interrupted again: the alignment attempt in flight is dropped" in lines, lines
+    r = s["relocalisation"]
+    assert not r["accepted"] and r["attempt_log"] and r["attempt_log"][-1]["reason"].startswith("stopped"), r
+    assert len(list((tmp_path / "b" / "depth").glob("*.png"))) == s["predicted"] >= 3
+    assert (tmp_path / "b" / "mesh.ply").stat().st_size > 1000
+    assert maps.info("room")["generation"] == before["generation"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_keyframes_kept_before_the_alignment_are_predicted_again_between_keyframes(model, revisit_room):
     """The attempt at the 3rd keyframe accepts in line. By default none of the 3 kept keyframes
     is predicted again in that keyframe: one is in each following frame that brings no keyframe
