@@ -321,7 +321,7 @@ class Relocaliser:
         try:
             self.ransac_worker = RansacWorker(np.asarray(self.map_pc.points), np.asarray(self.map_pc.normals),
                                               self.config)
-        except (OSError, RansacWorkerError) as e:
+        except (OSError, ValueError, RansacWorkerError) as e:     # ValueError: no pass_fds (not POSIX)
             self._fall_back(f"the RANSAC worker process did not start: {e}")
 
     def close(self) -> None:
