@@ -173,7 +173,11 @@ class DepthPipeline:
     def _settle_if_accepted(self) -> None:
         """An aligner accepted outside `_align` (a visual attempt, maybe in the landmark worker)."""
         if self.map_T_session is None and self.aligner is not None and self.aligner.accepted is not None:
-            self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "visual")
+            self._settle(accepted=True, by=self._accepted_by())
+
+    def _accepted_by(self) -> str:
+        """Which aligner accepted: `FirstAccepted.accepted_by`, else the aligner's own kind."""
+        return getattr(self.aligner, "accepted_by", None) or getattr(self.aligner, "by", "geometry")
 
     def process(self, frame: Frame) -> Optional[Keyframe]:
         st = self.stats
@@ -327,7 +331,7 @@ class DepthPipeline:
         if self.aligner is not None and hasattr(self.aligner, "finish"):
             self.aligner.finish()
             if self.map_T_session is None and self.aligner.accepted is not None:
-                self._settle(accepted=True, by=getattr(self.aligner, "accepted_by", None) or "geometry")
+                self._settle(accepted=True, by=self._accepted_by())
         if self.map_T_session is None:
             self._settle(accepted=False)
         while self._to_revise:
@@ -389,7 +393,7 @@ class DepthPipeline:
             return
         t0 = time.perf_counter()
         self._settle(accepted=self.aligner.accepted is not None,
-                     by=getattr(self.aligner, "accepted_by", None) or "geometry")
+                     by=self._accepted_by())
         t["relocalise"] += (time.perf_counter() - t0) * 1000    # re-predictions and fusion of the kept keyframes
 
 

@@ -10,8 +10,8 @@ features (0.7 s for the kitchen) while the session starts. The results are those
 same call in the parent (tested).
 
 Protocol (pickled over a socket pair, `multiprocessing.connection`): the parent sends
-("map", points_n3, normals_n3, config) once; the child answers ("ready", seconds) once the
-map's features are made, then ("T", map_T_session_44) for each ("ransac", ...) job, or
+("map", points_n3, normals_n3, config) once; the child answers ("ready", seconds taken) once
+the map's features are made, then ("T", map_T_session_44) for each ("ransac", ...) job, or
 ("error", text). The child ends when the parent closes its end or exits.
 """
 from __future__ import annotations
@@ -60,7 +60,7 @@ class RansacWorker:
             child.close()
         self._stop = weakref.finalize(self, _stop, self._proc, self._conn)
         self._lock = threading.Lock()
-        self._ready: Optional[float] = None
+        self._map_ready = False             # the child has answered "ready"
         # sent from a thread: the send blocks until the child has imported Open3D (about a second)
         msg = ("map", np.asarray(map_points_n3, np.float64), np.asarray(map_normals_n3, np.float64), config)
         self._map_error: Optional[Exception] = None
@@ -120,14 +120,13 @@ class RansacWorker:
         its FPFH features (33 x N); None if `stop()` turned true first (the child is stopped,
         later calls raise)."""
         with self._lock:
-            if self._ready is None:
+            if not self._map_ready:
                 self._map_sent.join()
                 if self._map_error is not None:
                     raise self._map_error
-                r = self._recv(stop)
-                if r is None:
+                if self._recv(stop) is None:
                     return None
-                self._ready = float(r[1])
+                self._map_ready = True
             self._send(("ransac", np.asarray(src_points_n3, np.float64), np.asarray(src_fpfh_dn, np.float64),
                         float(dist_m), int(seed)))
             r = self._recv(stop)

@@ -614,8 +614,8 @@ class RevisitAligner(AlignerProgress):
                 self.reloc.seed + 1000 * len(self.attempts))
         if not self.background:
             return apply(compute(snap, *args))
-        # one attempt at a time per process: each pins Open3D to one thread for its RANSAC
-        # (`_deterministic_ransac`)
+        # one attempt at a time per process: they share the Relocaliser's RANSAC process (and
+        # without it each pins all of Open3D to one thread, `_deterministic_ransac`)
         self._job = (worker("relocalise").submit(compute, snap, *args), apply)
         return None
 

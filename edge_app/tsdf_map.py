@@ -188,7 +188,8 @@ class TsdfMap:
         block's memory uninitialised (garbage or NaN, which can make its ray cast spin forever),
         so new blocks are zeroed here: weight 0 = never observed."""
         hm = self.vbg.hashmap()
-        kt = o3c.Tensor(np.ascontiguousarray(keys_n3, dtype=np.int32))
+        keys32 = np.ascontiguousarray(keys_n3, dtype=np.int32)
+        kt = o3c.Tensor(keys32)
         # only the missing keys are activated: Open3D grows the hash map when size + the number
         # of keys asked for exceeds its capacity, found or not (a revisit's carving asks for
         # 1-2k stored blocks; the rehash took 143 of a 220 ms fusion, 7-Scenes keyframe 183)
@@ -197,7 +198,7 @@ class TsdfMap:
         if not missing.any():
             return buf.numpy().astype(np.int64)
         capacity = hm.capacity()
-        new_buf, new_mask = hm.activate(o3c.Tensor(np.ascontiguousarray(np.asarray(keys_n3, np.int32)[missing])))
+        new_buf, new_mask = hm.activate(o3c.Tensor(keys32[missing]))
         if hm.capacity() != capacity:
             # the hash map doubled and freed its old buffers: hand them back to the system, or
             # with the CLI's allocator settings (edge_app/alloc.py) RSS keeps them (measured on
