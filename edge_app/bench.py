@@ -16,6 +16,9 @@ from .machine import format_machine, machine_info
 from .tsdf_map import TsdfMap
 
 
+REVISIT_DEPTH_SCALE = 1.3   # bench map's revisit: depth this much farther than the stored map
+
+
 def _stats_ms(seconds: list[float]) -> dict:
     a = np.asarray(seconds) * 1000.0
     return {"median_ms": round(float(np.median(a)), 3), "p95_ms": round(float(np.percentile(a, 95)), 3),
@@ -30,6 +33,7 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
     each)."""
     from tqdm import tqdm
     from .map_store import MapStore
+    from .pipeline import REVISIT_CONFLICT_DECAY
     frames = []
     for i in tqdm(range(len(seq)), desc="read", unit="frame", disable=not progress):
         f = seq.read(i)
@@ -60,6 +64,20 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
             t_ren.append(time.perf_counter() - t1)
         passes.append((t_int, t_ren, t_cast))
     (cold_int, cold_ren, _), (t_int, t_ren, t_cast) = passes
+    # a revisit along the same frames into two copies of the map, with conflict decay, its depth
+    # 1.3x the stored surfaces (as the model's on 7-Scenes keyframes 131, 183, 193), so that the
+    # rays carve through the stored blocks in front: the fusion as shipped, in chunks of blocks,
+    # and interleaved with it the same update in one pass over all blocks (the code before
+    # 2026-12-18); both copies stay bit-identical (tests/test_tsdf_map.py)
+    copies = [TsdfMap.from_arrays(m.config, *m.to_arrays()) for _ in range(2)]
+    copies[1].fuse_chunk_blocks = 1 << 30
+    t_rev, t_rev_one = [], []
+    for d, K, T in tqdm(frames, desc="revisit integrate, conflict decay", unit="frame", disable=not progress):
+        for mc, ts in zip(copies, (t_rev, t_rev_one)):
+            t0 = time.perf_counter()
+            mc.integrate(d * np.float32(REVISIT_DEPTH_SCALE), K, T, conflict_decay=REVISIT_CONFLICT_DECAY)
+            ts.append(time.perf_counter() - t0)
+    del copies
     t_small = []
     for d, K, T in tqdm(frames, desc=f"render {hint_wh[0]}x{hint_wh[1]}", unit="frame", disable=not progress):
         Ks = scale_K(K, size_wh, hint_wh)
@@ -94,6 +112,10 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
         "render_with_confidence_at_hint_size": {**_stats_ms(t_small), "size_wh": list(hint_wh)},
         "open3d_ray_cast_alone": _stats_ms(t_cast),
         "render_vs_ray_cast_alone": round(float(np.median(t_ren) / np.median(t_cast)), 3),
+        "revisit_integrate": {**_stats_ms(t_rev), "conflict_decay": REVISIT_CONFLICT_DECAY,
+                              "depth_scale": REVISIT_DEPTH_SCALE},
+        "revisit_integrate_one_pass": _stats_ms(t_rev_one),
+        "revisit_integrate_vs_one_pass": round(float(np.median(t_rev) / np.median(t_rev_one)), 3),
         "cold_first_pass": {"integrate": _stats_ms(cold_int), "render_with_confidence": _stats_ms(cold_ren)},
         "mesh_extraction": _stats_ms(t_mesh), "save": _stats_ms(t_save), "load": _stats_ms(t_load),
         "load_and_first_render": _stats_ms(t_first), "map_file_bytes": int(map_bytes),
@@ -102,7 +124,10 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
 
 
 def format_bench_map(r: dict) -> str:
-    rows = [("integrate", r["integrate"]), ("hint render + confidence", r["render_with_confidence"]),
+    rows = [("integrate", r["integrate"]),
+            (f"revisit integrate (x{r['revisit_integrate']['depth_scale']:g})", r["revisit_integrate"]),
+            ("  baseline: in one pass", r["revisit_integrate_one_pass"]),
+            ("hint render + confidence", r["render_with_confidence"]),
             (f"  same at {r['render_with_confidence_at_hint_size']['size_wh'][0]}x"
              f"{r['render_with_confidence_at_hint_size']['size_wh'][1]}", r["render_with_confidence_at_hint_size"]),
             ("  baseline: ray cast alone", r["open3d_ray_cast_alone"]),
@@ -115,6 +140,8 @@ def format_bench_map(r: dict) -> str:
     cold = r["cold_first_pass"]
     out.append(f"(first pass in a fresh process: integrate {cold['integrate']['median_ms']:.2f} ms, "
                f"render {cold['render_with_confidence']['median_ms']:.2f} ms median)")
+    out.append(f"revisit integrate in chunks of blocks / in one pass (interleaved): "
+               f"{r['revisit_integrate_vs_one_pass']:.3f}")
     out.append(f"render + confidence / culled Open3D ray cast alone (interleaved): "
                f"{r['render_vs_ray_cast_alone']:.3f}")
     out.append(f"map file {r['map_file_bytes'] / 1e6:.2f} MB vs Open3D npz {r['open3d_npz_bytes'] / 1e6:.2f} MB "

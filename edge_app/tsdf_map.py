@@ -34,6 +34,7 @@ _CPU = o3c.Device("CPU:0")
 BLOCK_NEAR_M = 0.05  # blocks closer to the camera plane than this are not ray cast
 RANGE_MAP_DOWN = 8   # Open3D ray-cast range map: 1 pixel per 8x8 image pixels
 LOOKUP_MAX_CELLS = 1 << 22  # dense block lookup table up to 16 MB (e.g. 65 x 65 x 4 m of 16 cm blocks)
+FUSE_CHUNK_BLOCKS = 128  # blocks per pass of the per-voxel fusion update (cache-sized temporaries)
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,7 @@ class TsdfMap:
         local = np.stack([i % res, (i // res) % res, i // (res * res)], axis=1).astype(np.float32)
         self._local_m = (local + np.float32(config.sample_offset_vox)) * np.float32(config.voxel_size_m)
         self.frames_integrated = 0
+        self.fuse_chunk_blocks = FUSE_CHUNK_BLOCKS   # `bench map` sets it huge for a one-pass baseline
         self._fragment_capacity = 0  # what Open3D's ray-cast fragment buffer is known to hold
         self._keys_cache: Optional[tuple[np.ndarray, np.ndarray]] = None  # reset when blocks are added
         self._lookup_cache: Optional[tuple] = None                            # likewise
@@ -237,6 +239,7 @@ class TsdfMap:
         h, w = depth.shape
         depth = np.where(np.isfinite(depth) & (depth >= cfg.depth_min_m) & (depth <= cfg.depth_max_m),
                          depth, np.float32(0))
+        conf = None
         if confidence_hw is not None:
             conf = np.asarray(confidence_hw, dtype=np.float32)
             if conf.shape != depth.shape:
@@ -260,27 +263,44 @@ class TsdfMap:
             return 0
         keys = block_keys.astype(np.float32)
         buf = self._activate(block_keys)
-        # camera-frame coordinates of every voxel of the touched blocks: B x res³ per axis
+        # camera-frame coordinates of the touched blocks' origins and of the voxels within a block
         R = cam_T_world[:3, :3].astype(np.float32)
         base = _rotate(keys * np.float32(cfg.block_resolution * cfg.voxel_size_m), R) \
             + cam_T_world[:3, 3].astype(np.float32)
         off = _rotate(self._local_m, R)
-        x = base[:, 0:1] + off[None, :, 0]
-        y = base[:, 1:2] + off[None, :, 1]
-        z = base[:, 2:3] + off[None, :, 2]
+        # in chunks of blocks, so that the per-voxel temporaries stay in the CPU's cache: one
+        # pass over all blocks made ~20 arrays of blocks x res³ (3.8 MB each for the 1,900
+        # blocks a carving revisit keyframe touches)
+        updated = 0
+        step = max(1, int(self.fuse_chunk_blocks))
+        for s in range(0, len(buf), step):
+            updated += self._fuse_blocks(buf[s:s + step], base[s:s + step], off,
+                                         depth, K_33, conf, conflict_decay)
+        self.frames_integrated += 1
+        return updated
+
+    def _fuse_blocks(self, buf: np.ndarray, base_b3: np.ndarray, off_v3: np.ndarray, depth_hw: np.ndarray,
+                     K_33: np.ndarray, conf_hw: Optional[np.ndarray], conflict_decay: float) -> int:
+        """The per-voxel update of `integrate` for the blocks at buffer indices `buf`, whose
+        origins are `base_b3` in camera coordinates (metres). Returns the voxels updated."""
+        cfg = self.config
+        h, w = depth_hw.shape
+        x = base_b3[:, 0:1] + off_v3[None, :, 0]
+        y = base_b3[:, 1:2] + off_v3[None, :, 1]
+        z = base_b3[:, 2:3] + off_v3[None, :, 2]
         zi = np.float32(1.0) / np.maximum(z, np.float32(1e-3))
         u = x * zi * np.float32(K_33[0, 0]) + np.float32(K_33[0, 2] + 0.5)
         v = y * zi * np.float32(K_33[1, 1]) + np.float32(K_33[1, 2] + 0.5)
         ok = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         pix = np.where(ok, v.astype(np.int32) * w + u.astype(np.int32), 0)
-        d = depth.reshape(-1).take(pix)
+        d = depth_hw.reshape(-1).take(pix)
         sdf = d - z
         trunc = np.float32(cfg.trunc_m)
         ok &= (d > 0) & (sdf >= -trunc)
         obs = np.minimum(np.float32(1.0), sdf / trunc)
         c = cfg.depth_confidence(d)
-        if confidence_hw is not None:
-            c = c * conf.reshape(-1).take(pix)
+        if conf_hw is not None:
+            c = c * conf_hw.reshape(-1).take(pix)
         w_obs = np.where(ok, np.float32(cfg.weight_step) * c, np.float32(0))
         tsdf, weight = self._views()
         t_old = tsdf[buf]
@@ -292,7 +312,6 @@ class TsdfMap:
         upd = ok & (w_obs > 0)
         tsdf[buf] = np.where(upd, (t_old * w_old + obs * w_obs) / np.where(upd, w_sum, 1), t_old)
         weight[buf] = np.minimum(np.float32(cfg.weight_cap), w_sum)
-        self.frames_integrated += 1
         return int(np.count_nonzero(upd))
 
     def _blocks_in_front(self, depth_hw: np.ndarray, K_33: np.ndarray, cam_T_world: np.ndarray) -> np.ndarray:

@@ -87,8 +87,11 @@ def test_bench_map_prints_and_writes_json(room_seq, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["frames"] == 32 and r["blocks"] > 0
     for k in ("integrate", "render_with_confidence", "render_with_confidence_at_hint_size", "mesh_extraction",
-              "save", "load", "load_and_first_render", "open3d_ray_cast_alone"):
+              "save", "load", "load_and_first_render", "open3d_ray_cast_alone", "revisit_integrate",
+              "revisit_integrate_one_pass"):
         assert r[k]["median_ms"] > 0 and r[k]["p95_ms"] >= r[k]["median_ms"]
+    assert r["revisit_integrate"]["n"] == r["frames"] and r["revisit_integrate"]["conflict_decay"] < 1
+    assert r["revisit_integrate_vs_one_pass"] > 0 and "in one pass" in text
     assert 0 < r["size_ratio_vs_open3d_npz"] < 0.125
     assert r["render_vs_ray_cast_alone"] > 0 and "ray cast alone" in text
     assert r["machine"]["cores"] >= 1 and "machine: " in text            # timings say where they were taken

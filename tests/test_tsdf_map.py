@@ -337,3 +337,26 @@ def test_fusing_stored_blocks_again_does_not_grow_the_hash_map():
     (ka, ta, wa), (kb, tb, wb) = (maps[k].to_arrays() for k in ("tight", "roomy"))
     oa, ob = np.lexsort(ka.T), np.lexsort(kb.T)
     assert np.array_equal(ka[oa], kb[ob]) and np.array_equal(ta[oa], tb[ob]) and np.array_equal(wa[oa], wb[ob])
+
+
+def test_fusion_in_chunks_of_blocks_equals_one_pass():
+    """Fusion runs its per-voxel update over a few blocks at a time (cache-sized temporaries):
+    the map must come out bit for bit as from one pass over all blocks, with per-pixel
+    confidences and with conflict decay carving through stored blocks."""
+    rng = np.random.default_rng(3)
+    conf_hw = rng.uniform(0.2, 1.0, (H, W)).astype(np.float32)
+
+    def fused(chunk):
+        m = TsdfMap()
+        m.fuse_chunk_blocks = chunk
+        counts = [m.integrate(room_depth(T), K, T, confidence_hw=conf_hw) for T in POSES[:6]]
+        # the revisit sees an object 0.8 m in front of the camera: carving through stored blocks
+        counts.append(m.integrate(np.minimum(room_depth(POSES[2]), np.float32(0.8)), K, POSES[2],
+                                  conflict_decay=0.5))
+        return m.to_arrays(), counts, m.num_blocks
+
+    (keys_a, tsdf_a, w_a), counts_a, n_a = fused(10 ** 9)
+    (keys_b, tsdf_b, w_b), counts_b, n_b = fused(7)
+    assert n_a > 100          # many chunks of 7 blocks
+    assert counts_a == counts_b and counts_a[-1] > 0
+    assert np.array_equal(keys_a, keys_b) and np.array_equal(tsdf_a, tsdf_b) and np.array_equal(w_a, w_b)
