@@ -71,7 +71,7 @@ def cmd_sim_scene(args) -> int:
     from sim.scene import generate_scene
     stats = generate_scene(args.out, seed=args.seed, frames=args.frames, size_wh=args.size,
                            textures_dir=args.textures, speed=args.speed, noise=not args.no_noise,
-                           progress=not args.quiet, overwrite=args.overwrite)
+                           progress=not args.quiet, overwrite=args.overwrite, inset_bake=args.inset_bake)
     print(f"rendered {stats['frames']} frames in {stats['seconds']:.1f} s "
           f"({stats['fps_rendered']:.1f} frames/s) to {args.out}")
     _write_json(args.json, stats)
@@ -508,6 +508,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0, help="camera speed factor")
     p.add_argument("--textures", default=None, help="texture folder (default: shared permissive set)")
     p.add_argument("--no-noise", action="store_true", help="no sensor noise on colour")
+    p.add_argument("--inset-bake", action="store_true",
+                   help="light baking off the edges where surfaces meet (generator 1.2; no dark creases)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--json", default=None, help="write stats JSON here")
     p = add(sim, "replay", cmd_sim_replay, "replay a dataset through the simulated camera and "

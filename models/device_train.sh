@@ -15,7 +15,9 @@
 # Only the no-hint stage can run there: the hint stage fuses TSDFs with Open3D (here).
 # Knobs (environment): BUDGET_S (whole script, default 560), ROOMS (160), VAL (4), FRAMES (120),
 # RENDER_S (most seconds for rendering, default 200), BATCH (16), LR (4e-4), WORKERS (8),
-# DEVICE (cuda), RAYCASTER (torch-cuda), WORK (/tmp/devtrain), PYTHON (python3). A CPU rehearsal here:
+# DEVICE (cuda), RAYCASTER (torch-cuda), WORK (/tmp/devtrain), PYTHON (python3), INSET_BAKE (1: the
+# rooms of generator 1.2 without the dark creases of the shipped model's training rooms; 0: as those).
+# A CPU rehearsal here:
 #   OUT=/tmp/o PYTHON=.venv/bin/python DEVICE=cpu RAYCASTER=open3d ROOMS=2 VAL=1 FRAMES=14 BATCH=2 WORKERS=2 \
 #     bash models/device_train.sh train
 set -euo pipefail
@@ -42,6 +44,7 @@ train)
   BUDGET_S=${BUDGET_S:-560}; ROOMS=${ROOMS:-160}; VAL=${VAL:-4}; FRAMES=${FRAMES:-120}
   RENDER_S=${RENDER_S:-200}; BATCH=${BATCH:-16}; LR=${LR:-4e-4}; WORKERS=${WORKERS:-8}
   DEVICE=${DEVICE:-cuda}; RAYCASTER=${RAYCASTER:-torch-cuda}; WORK=${WORK:-/tmp/devtrain}; PY=${PYTHON:-python3}
+  bake=(); [ "${INSET_BAKE:-1}" = 1 ] && bake=(--inset-bake)
   export PYTHONUNBUFFERED=1
   t0=$(date +%s)
   left() { echo $(( BUDGET_S - ($(date +%s) - t0) )); }
@@ -52,7 +55,7 @@ train)
   [ -f "$KIT/run/last.pt" ] && cp "$KIT/run/last.pt" "$WORK/run/last.pt" && echo "resuming from the carried last.pt"
   # rendering: at most RENDER_S; the rooms complete by then are used
   timeout "$RENDER_S" "$PY" -m models.scenes --root "$WORK/rooms" --train "$ROOMS" --val "$VAL" \
-    --frames "$FRAMES" --workers "$WORKERS" --raycaster "$RAYCASTER" --textures "$KIT/textures" \
+    --frames "$FRAMES" --workers "$WORKERS" --raycaster "$RAYCASTER" --textures "$KIT/textures" ${bake[@]+"${bake[@]}"} \
     2>&1 | tee "$OUT/render.log" || echo "rendering stopped after $RENDER_S s; training on the complete rooms"
   "$PY" - "$WORK/rooms" <<'PY'
 import json, sys

@@ -9,7 +9,9 @@ Seeds: training 1000.., validation 9000.. (never trained on).
 
 `--look-around P` gives each leg of the training paths probability P of turning to a new view from
 almost the same spot (`sim.scene.generate_scene(look_around=)`); the validation rooms keep the
-plain paths so that validation figures stay comparable between runs. A root holds one setting:
+plain paths so that validation figures stay comparable between runs. `--inset-bake` (generator
+1.2) renders every room, validation included, without the dark creases of the 1.0/1.1 light
+baking along edges where two surfaces meet (`sim.scene.bake_points`). A root holds one setting:
 rendering into a root made with another is refused.
 """
 from __future__ import annotations
@@ -42,6 +44,8 @@ def main(argv=None) -> int:
                          "Open3D: torch-cuda)")
     ap.add_argument("--look-around", type=float, default=0.0,
                     help="probability that a training path's leg turns from almost the same spot (0-1)")
+    ap.add_argument("--inset-bake", action="store_true",
+                    help="light baking off the edges where surfaces meet (generator 1.2; no dark creases)")
     a = ap.parse_args(argv)
     if not 0 <= a.look_around <= 1:
         ap.error(f"--look-around must be in [0, 1], got {a.look_around}")
@@ -50,14 +54,15 @@ def main(argv=None) -> int:
     val = range(VAL_SEED0, VAL_SEED0 + a.val)
     try:
         render_scenes(a.root, train, a.frames, (w, h), a.fps, a.workers, look_around=a.look_around,
-                      raycaster=a.raycaster, textures_dir=a.textures)
+                      raycaster=a.raycaster, textures_dir=a.textures, inset_bake=a.inset_bake)
         render_scenes(a.root, val, a.val_frames, (w, h), a.fps, a.workers, raycaster=a.raycaster,
-                      textures_dir=a.textures)
+                      textures_dir=a.textures, inset_bake=a.inset_bake)
     except ValueError as e:
         ap.error(str(e))
     (Path(a.root) / "splits.json").write_text(json.dumps({"train": list(train), "val": list(val),
                                                           "size_wh": [w, h], "fps": a.fps,
-                                                          "look_around": a.look_around}, indent=1))
+                                                          "look_around": a.look_around,
+                                                          "inset_bake": a.inset_bake}, indent=1))
     return 0
 
 

@@ -20,9 +20,11 @@ cylinders, spheres). Surfaces carry real-photo textures from a folder (see
 mirrored repeat and mip-mapped by pixel footprint.
 
 Shading: per-vertex baked lighting (ambient x ambient occlusion + 1-3 point lights with ray-cast
-shadows and a soft unshadowed fill light), interpolated across triangles; a camera model with
-auto-exposure, vignetting, gamma 2, white balance and, with `noise=True`, gaussian pixel noise
-and slight exposure / white-balance / gamma variation. Depth never gets noise.
+shadows and a soft unshadowed fill light), interpolated across triangles (with `inset_bake`,
+generator 1.2, without the dark creases that 1.0 and 1.1 bake along edges where surfaces meet);
+a camera model with auto-exposure, vignetting, gamma 2, white balance and, with `noise=True`,
+gaussian pixel noise and slight exposure / white-balance / gamma variation. Depth never gets
+noise.
 
 Camera path: handheld-like. Viewpoints are drawn in free space (>= 0.45 m from walls and
 furniture footprints in plan, camera height 0.8-2.0 m), each looking at a surface 0.5-4 m away;
@@ -64,8 +66,10 @@ from edge_app.frame import Frame
 from . import textures as tex
 
 GENERATOR = "edge-app-procedural-room"
-GENERATOR_VERSION = "1.1"  # 1.1: look-around legs (look_around = 0 gives the 1.0 paths)
+GENERATOR_VERSION = "1.2"  # 1.1: look-around legs (look_around = 0 gives the 1.0 paths);
+#                            1.2: inset light baking (inset_bake = False gives the 1.0/1.1 images)
 
+BAKE_LIFT_M = 4e-3             # light-baking rays start this far off the surface (and, inset, inward)
 TILE = 512                     # texture tile size (level 0 of the mip pyramid)
 MIP_LEVELS = 6                 # 512 .. 16
 LOG2_TILE = 9
@@ -856,12 +860,44 @@ def _jsonable(v):
 # ------------------------------------------------------------------------------------------
 # the renderer
 
+def bake_points(tris_t33: np.ndarray, nrm_t33: np.ndarray, inset: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The vertices that light baking evaluates: (unit normals V x 3, the vertex of each
+    triangle corner T*3, the rays' start points V x 3, metres). A vertex is a distinct
+    (position, normal) pair, so a room corner is three vertices, one per surface.
+
+    Starts lie `BAKE_LIFT_M` along the normal. A vertex on an edge where its surface meets
+    another (a wall on the floor, a cabinet's side on the floor) is then still on the other
+    surface, which the ray cast hits at t = 0: no ambient and no direct light, a dark crease
+    along every such edge (20 % of seed 5's vertices; generators 1.0 and 1.1). `inset` (1.2)
+    also moves the start as far again towards the centroids of the vertex's own triangles,
+    within its surface, which keeps it off every neighbouring surface; inside a face it only
+    shifts the start sideways."""
+    P = tris_t33.reshape(-1, 3)
+    N = nrm_t33.reshape(-1, 3)
+    N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    key = np.concatenate([np.round(P * 1e4), np.round(N * 1e3)], axis=1).astype(np.int64)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    first = np.zeros(len(uniq), np.int64)
+    first[inv[::-1]] = np.arange(len(inv))[::-1]
+    p, n = P[first], N[first]
+    origin = p + n * BAKE_LIFT_M
+    if inset:
+        to_centroid = np.repeat(tris_t33.mean(axis=1), 3, axis=0) - P      # per corner
+        inward = np.stack([np.bincount(inv, weights=to_centroid[:, a], minlength=len(p)) for a in range(3)], 1)
+        inward -= n * np.einsum("ij,ij->i", inward, n)[:, None]
+        norm = np.linalg.norm(inward, axis=1, keepdims=True)
+        origin = origin + np.where(norm > 1e-9, inward / np.maximum(norm, 1e-12), 0.0) * BAKE_LIFT_M
+    return n, inv, origin
+
+
 class _Renderer:
     """Ray-casting renderer of one scene at one image size. Not thread-safe."""
 
     def __init__(self, layout: _Layout, size_wh: tuple[int, int], K_33: np.ndarray,
-                 rng: np.random.Generator, noise: bool, raycaster: str = "open3d"):
+                 rng: np.random.Generator, noise: bool, raycaster: str = "open3d", inset_bake: bool = False):
         self.layout = layout
+        self.inset_bake = inset_bake
         self.w, self.h = size_wh
         self.K = K_33
         tris, nrm, uv, tpm, mat, obj = layout.soup.arrays()
@@ -926,17 +962,8 @@ class _Renderer:
         """Irradiance (scalar, linear) at every triangle corner: ambient x AO + shadowed point
         lights + an unshadowed fill light; emissive materials get their constant."""
         L = self.layout
-        P = tris.reshape(-1, 3)
-        N = nrm.reshape(-1, 3)
-        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-        key = np.concatenate([np.round(P * 1e4), np.round(N * 1e3)], axis=1).astype(np.int64)
-        uniq, inv = np.unique(key, axis=0, return_inverse=True)
-        inv = inv.reshape(-1)
-        first = np.zeros(len(uniq), np.int64)
-        first[inv[::-1]] = np.arange(len(inv))[::-1]
-        p, n = P[first], N[first]
-        V = len(p)
-        origin = p + n * 4e-3
+        n, inv, origin = bake_points(tris, nrm, self.inset_bake)
+        V = len(n)
         # ambient occlusion: fixed cosine-weighted hemisphere set, distance-weighted
         k = 24
         i = np.arange(k) + 0.5
@@ -1556,7 +1583,7 @@ def _pose(p: np.ndarray, forward: np.ndarray) -> np.ndarray:
 def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), textures_dir=None,
                    speed: float = 1.0, fps: float = 30.0, noise: bool = True, progress: bool = True,
                    overwrite: bool = False, path_variant: int = 0, look_around: float = 0.0,
-                   raycaster: str = "open3d") -> dict:
+                   raycaster: str = "open3d", inset_bake: bool = False) -> dict:
     """Render one procedural room along a handheld-like camera path into `out_dir` (own
     sequence format: rgb/*.jpg quality 95, depth/*.png uint16 mm, frames.jsonl with K and
     world_T_cam), plus `mesh.ply` (the reference mesh, world frame, metres) and `scene.json`
@@ -1573,7 +1600,9 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     (0-1) that a leg of the path turns to a new view from almost the same spot (rotation with
     little translation) instead of moving 0.3-1.3 m; 0 = the generator 1.0 path. raycaster:
     "open3d" (Embree), or "torch" / "torch-cuda" (`sim.torch_raycast`, for machines without
-    Open3D: the same images up to float rounding, `tests/test_torch_raycast.py`).
+    Open3D: the same images up to float rounding, `tests/test_torch_raycast.py`). inset_bake
+    (generator 1.2): light baking starts its rays off the edges where two surfaces meet, so
+    those edges are no longer dark creases (`bake_points`); False = the 1.0/1.1 images.
 
     Returns stats: frames, seconds (wall time, all included), fps_rendered (frames / seconds,
     end to end), render_fps (the frame loop only: render + write), setup_seconds, room_size_m
@@ -1613,7 +1642,7 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     out = Path(out_dir)
     tune_allocator()  # ~20 % of frame time went to page faults of fresh ray-cast buffers
     variant = (f" path={int(path_variant)}" if path_variant else "") + \
-        (f" look_around={look_around:g}" if look_around else "")
+        (f" look_around={look_around:g}" if look_around else "") + (" inset_bake" if inset_bake else "")
     writer = SequenceWriter(out, name=out.name, source=f"{GENERATOR} {GENERATOR_VERSION} seed={seed}{variant}",
                             rgb_ext=".jpg", jpeg_quality=95, overwrite=overwrite)
     bar = None
@@ -1624,7 +1653,7 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         K = default_K((w, h))
         renderer = _Renderer(layout, (w, h), K, np.random.default_rng([seed, 2] if not path_variant
                                                                       else [seed, 2, int(path_variant)]), noise,
-                             raycaster)
+                             raycaster, bool(inset_bake))
         path_rng = np.random.default_rng([seed, 1] if not path_variant else [seed, 1, int(path_variant)])
         look_rng = np.random.default_rng([seed, 3] if not path_variant else [seed, 3, int(path_variant)])
         planner = _PathPlanner(layout, renderer, path_rng, float(fps), float(speed), float(look_around), look_rng)
@@ -1634,7 +1663,7 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         med = np.median(low.reshape(len(poses), -1), axis=1)
         in_range = float(np.mean((med >= VIEW_DEPTH_RANGE_M[0]) & (med <= VIEW_DEPTH_RANGE_M[1])))
         _write_scene_files(out, layout, renderer, seed, (w, h), K, fps, speed, look_around, noise, lib, tdir,
-                           revisits, clearance, med, raycaster)
+                           revisits, clearance, med, raycaster, bool(inset_bake))
         t_setup = time.perf_counter() - t_start
 
         if progress:
@@ -1731,7 +1760,8 @@ def _write_mesh(out: Path, tris_t33: np.ndarray, colours_t3: np.ndarray) -> None
 
 
 def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, size_wh, K, fps, speed, look_around,
-                       noise, lib, tdir, revisits, clearance, med, raycaster="open3d") -> None:
+                       noise, lib, tdir, revisits, clearance, med, raycaster="open3d",
+                       inset_bake: bool = False) -> None:
     _write_mesh(out, renderer.tris, np.array([m.mean_rgb for m in layout.materials])[renderer.tri_mat])
     info = {
         "generator": GENERATOR,
@@ -1745,6 +1775,7 @@ def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, si
         "fps": fps,
         "speed": speed,
         "look_around": look_around,
+        "inset_bake": inset_bake,
         "noise": noise,
         "texture_source": lib.source,
         "textures_dir": str(tdir) if tdir is not None else None,

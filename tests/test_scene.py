@@ -373,7 +373,7 @@ def test_non_empty_out_dir_needs_overwrite(tmp_path):
 
 def test_training_set_refuses_to_mix_path_kinds(tmp_path):
     """`models.scenes` keeps one kind of room per root: a complete scene rendered with another
-    look_around, size, frame rate or frame count is refused by name before anything is
+    look_around, bake, size, frame rate or frame count is refused by name before anything is
     rendered, and the CLI exits 2; a matching one is reused as it is."""
     from models.scenes import main, render_scenes, scene_dir
     quiet = {"log": lambda *_: None}
@@ -384,7 +384,8 @@ def test_training_set_refuses_to_mix_path_kinds(tmp_path):
     assert (d / "scene.json").stat().st_mtime_ns == mtime
     for kw, text in (({"look_around": 0.25}, "look_around=0.0, asked for look_around=0.25"),
                      ({"size_wh": (96, 72)}, r"size_wh=\[64, 48\], asked for size_wh=\[96, 72\]"),
-                     ({"fps": 30.0}, "fps=10.0, asked for fps=30.0"), ({"frames": 3}, "frames=2, asked for frames=3")):
+                     ({"fps": 30.0}, "fps=10.0, asked for fps=30.0"), ({"frames": 3}, "frames=2, asked for frames=3"),
+                     ({"inset_bake": True}, "inset_bake=False, asked for inset_bake=True")):
         args = {"frames": 2, "size_wh": (64, 48), "fps": 10.0, **kw}
         with pytest.raises(ValueError, match="scene_01000 was rendered with " + text):
             render_scenes(tmp_path, [1000, 1001], args.pop("frames"), args.pop("size_wh"), **args, **quiet)
@@ -394,3 +395,42 @@ def test_training_set_refuses_to_mix_path_kinds(tmp_path):
     assert e.value.code == 2
     with pytest.raises(SystemExit):
         main(["--root", str(tmp_path), "--look-around", "2"])
+
+
+def test_inset_bake_keeps_bake_rays_off_neighbouring_surfaces(tmp_path):
+    """Generators 1.0/1.1 start a vertex's light-baking rays 4 mm along its normal; at an edge
+    where its surface meets another (wall on floor, cabinet side on floor) that start is still on
+    the other surface, which the rays hit at once: a dark crease. The inset starts (1.2) must
+    leave few vertices there, and where the room's images change they must get lighter (seed
+    1003's 30 frames at 256x192: 5.4 % of the pixels changed by more than 8 grey levels, 99.9 %
+    of those lighter); inset_bake=False must keep the old images exactly."""
+    import cv2
+    layout = S._build_layout(np.random.default_rng([5, 0]), T.scan_textures(S.default_textures_dir()))
+    tris, nrm, *_ = layout.soup.arrays()
+    r = S._Renderer(layout, (64, 48), S.default_K((64, 48)), np.random.default_rng([5, 2]), False)
+    on_surface = {}
+    for inset in (False, True):
+        n, inv, origin = S.bake_points(tris, nrm, inset)
+        assert len(inv) == len(tris) * 3 and inv.max() == len(n) - 1
+        helper = np.where(np.abs(n[:, 2:3]) < 0.9, np.array([[0, 0, 1.0]]), np.array([[1.0, 0, 0]]))
+        t1 = np.cross(n, helper)
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        t2 = np.cross(n, t1)
+        t_min = np.full(len(n), np.inf)
+        for d in (n, 0.3 * n + t1, 0.3 * n - t1, 0.3 * n + t2, 0.3 * n - t2):   # up and four grazing rays
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+            t_min = np.minimum(t_min, r.scene.cast_rays(np.concatenate([origin, d], 1).astype(np.float32))["t_hit"])
+        on_surface[inset] = float(np.mean(t_min < 1e-3))
+    assert on_surface[False] > 0.15 and on_surface[True] < 0.05, on_surface
+    imgs = {}
+    for inset in (None, False, True):
+        kw = {} if inset is None else {"inset_bake": inset}
+        out = tmp_path / f"room_{inset}"
+        S.generate_scene(out, seed=5, frames=2, size_wh=(96, 72), progress=False, noise=False, **kw)
+        imgs[inset] = [cv2.imread(str(p)) for p in sorted((out / "rgb").glob("*.jpg"))]
+        assert json.loads((out / "scene.json").read_text())["inset_bake"] is bool(inset)
+    assert all(np.array_equal(a, b) for a, b in zip(imgs[None], imgs[False]))
+    # where the images change, they get lighter: the creases were missing light
+    change = np.stack(imgs[True]).astype(float).mean(-1) - np.stack(imgs[False]).astype(float).mean(-1)
+    changed = np.abs(change) > 8
+    assert changed.mean() > 0.005 and np.mean(change[changed] > 0) > 0.95
