@@ -30,7 +30,7 @@ def bench_map(seq: SequenceReader, repeats: int = 3, size_wh: tuple[int, int] = 
     """Integrate every frame's ground truth (timed per frame), render a hint with confidence at
     every frame's pose (at `size_wh`, and at `hint_wh`, the edge model's output size, which is
     what its pipeline renders), extract the mesh, save and reload the map file (`repeats` times
-    each)."""
+    each); and time a revisit's fusion with conflict decay against the one-pass update."""
     from tqdm import tqdm
     from .map_store import MapStore
     from .pipeline import REVISIT_CONFLICT_DECAY
