@@ -403,7 +403,8 @@ def test_inset_bake_keeps_bake_rays_off_neighbouring_surfaces(tmp_path):
     the other surface, which the rays hit at once: a dark crease. The inset starts (1.2) must
     leave few vertices there, and where the room's images change they must get lighter (seed
     1003's 30 frames at 256x192: 5.4 % of the pixels changed by more than 8 grey levels, 99.9 %
-    of those lighter); inset_bake=False must keep the old images exactly."""
+    of those lighter). inset_bake=False is the default (the 1.1 images: byte for byte the same as
+    the 1.1 code's for seed 1003, checked when 1.2 was written)."""
     import cv2
     layout = S._build_layout(np.random.default_rng([5, 0]), T.scan_textures(S.default_textures_dir()))
     tris, nrm, *_ = layout.soup.arrays()
