@@ -273,16 +273,19 @@ class TsdfMap:
         # blocks a carving revisit keyframe touches)
         updated = 0
         step = max(1, int(self.fuse_chunk_blocks))
+        views = self._views()
         for s in range(0, len(buf), step):
-            updated += self._fuse_blocks(buf[s:s + step], base[s:s + step], off,
+            updated += self._fuse_blocks(views, buf[s:s + step], base[s:s + step], off,
                                          depth, K_33, conf, conflict_decay)
         self.frames_integrated += 1
         return updated
 
-    def _fuse_blocks(self, buf: np.ndarray, base_b3: np.ndarray, off_v3: np.ndarray, depth_hw: np.ndarray,
-                     K_33: np.ndarray, conf_hw: Optional[np.ndarray], conflict_decay: float) -> int:
-        """The per-voxel update of `integrate` for the blocks at buffer indices `buf`, whose
-        origins are `base_b3` in camera coordinates (metres). Returns the voxels updated."""
+    def _fuse_blocks(self, views: tuple[np.ndarray, np.ndarray], buf: np.ndarray, base_b3: np.ndarray,
+                     off_v3: np.ndarray, depth_hw: np.ndarray, K_33: np.ndarray, conf_hw: Optional[np.ndarray],
+                     conflict_decay: float) -> int:
+        """The per-voxel update of `integrate` for the blocks at buffer indices `buf` of the
+        (tsdf, weight) `views`, whose origins are `base_b3` in camera coordinates (metres).
+        Returns the voxels updated."""
         cfg = self.config
         h, w = depth_hw.shape
         x = base_b3[:, 0:1] + off_v3[None, :, 0]
@@ -302,7 +305,7 @@ class TsdfMap:
         if conf_hw is not None:
             c = c * conf_hw.reshape(-1).take(pix)
         w_obs = np.where(ok, np.float32(cfg.weight_step) * c, np.float32(0))
-        tsdf, weight = self._views()
+        tsdf, weight = views
         t_old = tsdf[buf]
         w_old = weight[buf]
         if conflict_decay < 1.0:
