@@ -136,14 +136,18 @@ def test_an_attempt_asked_to_stop_during_ransac_stops_its_process(kitchen):
     reloc = Relocaliser(kitchen["reloc"].tsdf_map)
     calls = []
 
-    def stop():         # false at the check before the first RANSAC run, true once it is running
-        calls.append(1)
-        return len(calls) > 2
+    first = reloc.ransac_worker
+
+    def stop():         # false until the child holds the map's features and has its RANSAC job, then
+        if first._map_ready:        # true at the second poll (40 ms into a run of seconds)
+            calls.append(1)
+        return len(calls) > 1
     sd, sK, sP = kitchen["session"]
     pc = session_cloud(sd, sK, [T @ P for P in sP])
-    first = reloc.ransac_worker
     a = reloc.try_align(pc, stop=stop)
     assert not a.accepted and a.reason.startswith("stopped") and a.fitness == 0.0
+    # killed while its RANSAC ran: a run that had returned would have left the child alive
+    assert first._map_ready
     assert not first.alive and first._proc.returncode is not None
     b = reloc.try_align(session_cloud(sd, sK, [T @ P for P in sP]))
     assert reloc.ransac_worker is not first and reloc.ransac_worker.alive and b.accepted, b.reason
