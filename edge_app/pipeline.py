@@ -281,10 +281,13 @@ class DepthPipeline:
         7-Scenes revisit; `bench pipeline` measures the landmarks alone). A visual acceptance
         then takes effect at the first frame after its job ends. At most 2 jobs wait."""
         self._collect_landmarks(block=True, keep=1)
-        observe = self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe")
         # copies: the caller may reuse the frame's buffers once `process` returns
         self._landmark_jobs.append(worker("landmarks").submit(
-            self._make_landmarks, frame.rgb_hw3.copy(), np.array(frame.K_33), T.copy(), observe))
+            self._make_landmarks, frame.rgb_hw3.copy(), np.array(frame.K_33), T.copy(), self._aligner_observes()))
+
+    def _aligner_observes(self) -> bool:
+        """A keyframe's features go to the aligner: before an alignment, to one that reads them."""
+        return self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe")
 
     def _make_landmarks(self, rgb_hw3, K_33, T, observe: bool):
         """(landmarks ms, visual attempt ms or None), in the landmark worker."""
@@ -299,12 +302,11 @@ class DepthPipeline:
         """In line: triangulate the keyframe's features into the session's landmarks; before
         an alignment, give them to the aligner (a visual aligner can accept here, so this very
         keyframe already gets the stored map's hint)."""
-        t["landmarks"], features = self._add_landmarks(frame.rgb_hw3, frame.K_33, T)
-        if self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe"):
-            t0 = time.perf_counter()
-            self.aligner.observe(features)
+        t0 = time.perf_counter()
+        t["landmarks"], visual_ms = self._make_landmarks(frame.rgb_hw3, frame.K_33, T, self._aligner_observes())
+        if visual_ms is not None:
             self._settle_if_accepted()
-            t["visual"] = (time.perf_counter() - t0) * 1000
+            t["visual"] = (time.perf_counter() - t0) * 1000 - t["landmarks"]     # the attempt and what it settles
 
     def _add_landmarks(self, rgb_hw3: np.ndarray, K_33: np.ndarray, T: np.ndarray):
         """(ms, features): the keyframe's features triangulated into the session's landmarks."""
