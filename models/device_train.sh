@@ -16,7 +16,10 @@
 # Knobs (environment): BUDGET_S (whole script, default 560), ROOMS (160), VAL (4), FRAMES (120),
 # RENDER_S (most seconds for rendering, default 200), BATCH (16), LR (4e-4), WORKERS (8),
 # DEVICE (cuda), RAYCASTER (torch-cuda), WORK (/tmp/devtrain), PYTHON (python3), INSET_BAKE (1: the
-# rooms of generator 1.2 without the dark creases of the shipped model's training rooms; 0: as those).
+# rooms of generator 1.2 without the dark creases of the shipped model's training rooms; 0: as those),
+# LOOK_AROUND (0.25: the share of path legs that turn from almost the same spot, `models.scenes
+# --look-around`; 0: the shipped model's plain paths). The defaults render the rooms of the CPU run
+# started on 2026-12-18 (/tmp/s15/runL there), so that `prepare RUN` can resume it here.
 # A CPU rehearsal here:
 #   OUT=/tmp/o PYTHON=.venv/bin/python DEVICE=cpu RAYCASTER=open3d ROOMS=2 VAL=1 FRAMES=14 BATCH=2 WORKERS=2 \
 #     bash models/device_train.sh train
@@ -44,7 +47,8 @@ train)
   BUDGET_S=${BUDGET_S:-560}; ROOMS=${ROOMS:-160}; VAL=${VAL:-4}; FRAMES=${FRAMES:-120}
   RENDER_S=${RENDER_S:-200}; BATCH=${BATCH:-16}; LR=${LR:-4e-4}; WORKERS=${WORKERS:-8}
   DEVICE=${DEVICE:-cuda}; RAYCASTER=${RAYCASTER:-torch-cuda}; WORK=${WORK:-/tmp/devtrain}; PY=${PYTHON:-python3}
-  bake=(); [ "${INSET_BAKE:-1}" = 1 ] && bake=(--inset-bake)
+  room_opts=(); [ "${INSET_BAKE:-1}" = 1 ] && room_opts=(--inset-bake)
+  room_opts+=(--look-around "${LOOK_AROUND:-0.25}")
   export PYTHONUNBUFFERED=1
   t0=$(date +%s)
   left() { echo $(( BUDGET_S - ($(date +%s) - t0) )); }
@@ -55,7 +59,7 @@ train)
   [ -f "$KIT/run/last.pt" ] && cp "$KIT/run/last.pt" "$WORK/run/last.pt" && echo "resuming from the carried last.pt"
   # rendering: at most RENDER_S; the rooms complete by then are used
   timeout "$RENDER_S" "$PY" -m models.scenes --root "$WORK/rooms" --train "$ROOMS" --val "$VAL" \
-    --frames "$FRAMES" --workers "$WORKERS" --raycaster "$RAYCASTER" --textures "$KIT/textures" ${bake[@]+"${bake[@]}"} \
+    --frames "$FRAMES" --workers "$WORKERS" --raycaster "$RAYCASTER" --textures "$KIT/textures" "${room_opts[@]}" \
     2>&1 | tee "$OUT/render.log" || echo "rendering stopped after $RENDER_S s; training on the complete rooms"
   "$PY" - "$WORK/rooms" <<'PY'
 import json, sys
