@@ -31,7 +31,9 @@ import copy
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -47,6 +49,44 @@ from .losses import total_loss
 from .network import CONFIGS, DoubleTake
 
 CKPT = "last.pt"
+
+
+class StopRequest:
+    """Ctrl-C or SIGTERM while training: the step in hand finishes and the chunk ends with a
+    checkpoint, as at `--hours`, so that stopping a run loses nothing. A second signal acts at
+    once, as without this (the last periodic checkpoint is kept). Installed only in the main
+    thread; the previous handlers come back on exit."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, log):
+        self.log, self.signum, self._old, self._pid = log, None, {}, os.getpid()
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def _handle(self, signum, frame):
+        if os.getpid() != self._pid:                # a forked batch loader: its parent stops it
+            return
+        if self.signum is not None:                 # the second one: the default behaviour now
+            signal.signal(signum, self._old.get(signum, signal.SIG_DFL))
+            signal.raise_signal(signum)
+            return
+        self.signum = signum
+        self.log(f"{signal.Signals(signum).name}: stopping after this step with a checkpoint "
+                 f"(again to stop at once)")
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        return False
+
+    @property
+    def exit_code(self) -> int:
+        """0 when no signal came, else the shell's 128 + the signal's number."""
+        return 0 if self.signum is None else 128 + int(self.signum)
 
 
 def _batch_to(b: dict, dev) -> dict:
@@ -389,81 +429,86 @@ def main(argv=None) -> int:
         log(f"checkpoint {ck} at step {state['step']}{tag}")
     checkpoint.t = time.perf_counter()
 
-    train_mode()
-    batches = None                                      # this epoch's batches from state["pos"] on
-    while state["step"] < a.steps and hints_ready:
-        if time.perf_counter() > deadline:
-            log(f"time limit of {a.hours} h reached")
-            break
-        stale = (state["hints"] is not None and a.hint_refresh_every > 0
-                 and state["step"] - state["hints"] >= a.hint_refresh_every)
-        if (state["hints"] is None and state["step"] >= a.hint_from) or stale:
-            state["hints"] = state["step"]
-            checkpoint(" (hints refreshed)" if stale else " (hint stage starts)")
-            hints_ready = attach_hints()
-            batches = None                              # the samples change: a new loader
-            if not hints_ready:
+    stop = StopRequest(log)
+    with stop:
+        train_mode()
+        batches = None                                      # this epoch's batches from state["pos"] on
+        while state["step"] < a.steps and hints_ready:
+            if time.perf_counter() > deadline:
+                log(f"time limit of {a.hours} h reached")
                 break
-        if batches is None:
-            train.epoch = state["epoch"]
-            batches = _epoch_batches(train, a.seed, state["epoch"], state["pos"], a.batch, a.loader_workers,
-                                     dev.type == "cuda")
-        b = next(batches, None)
-        if b is None:
-            state["epoch"] += 1
-            state["pos"] = 0
-            batches = None
-            continue
-        b = _batch_to(b, dev)
-        outs = forward(net, b)
-        loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"], b["world_T_src"])
-        if hint_only:
-            x = hint_io["x"]
-            none = (x[:, 1:2] < 0).to(x.dtype)               # |hint - plane| is -1 where there is no hint
-            keep = (((hint_io["y"] - keep_anchor(x)) ** 2) * none).sum() / none.sum().clamp(min=1.0)
-            parts["keep"] = float(keep.detach())
-            loss = loss + a.keep_weight * keep
-        if not torch.isfinite(loss):
-            # one bad batch (e.g. a degenerate view) must not end a chunk: skip it, but stop when
-            # it keeps happening (the weights have diverged; the last checkpoint is kept)
+            if stop.signum is not None:
+                break
+            stale = (state["hints"] is not None and a.hint_refresh_every > 0
+                     and state["step"] - state["hints"] >= a.hint_refresh_every)
+            if (state["hints"] is None and state["step"] >= a.hint_from) or stale:
+                state["hints"] = state["step"]
+                checkpoint(" (hints refreshed)" if stale else " (hint stage starts)")
+                hints_ready = attach_hints()
+                batches = None                              # the samples change: a new loader
+                if not hints_ready:
+                    break
+            if batches is None:
+                train.epoch = state["epoch"]
+                batches = _epoch_batches(train, a.seed, state["epoch"], state["pos"], a.batch, a.loader_workers,
+                                         dev.type == "cuda")
+            b = next(batches, None)
+            if b is None:
+                state["epoch"] += 1
+                state["pos"] = 0
+                batches = None
+                continue
+            b = _batch_to(b, dev)
+            outs = forward(net, b)
+            loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"], b["world_T_src"])
+            if hint_only:
+                x = hint_io["x"]
+                none = (x[:, 1:2] < 0).to(x.dtype)               # |hint - plane| is -1 where there is no hint
+                keep = (((hint_io["y"] - keep_anchor(x)) ** 2) * none).sum() / none.sum().clamp(min=1.0)
+                parts["keep"] = float(keep.detach())
+                loss = loss + a.keep_weight * keep
+            if not torch.isfinite(loss):
+                # one bad batch (e.g. a degenerate view) must not end a chunk: skip it, but stop when
+                # it keeps happening (the weights have diverged; the last checkpoint is kept)
+                state["pos"] += a.batch
+                bad_run = state.get("bad_run", 0) + 1
+                state["bad_run"], state["skipped_batches"] = bad_run, state.get("skipped_batches", 0) + 1
+                log(f"step {state['step']}: loss not finite ({parts}), batch skipped ({bad_run} in a row)")
+                if bad_run >= 20:
+                    raise SystemExit("20 non-finite losses in a row: training diverged; not checkpointing")
+                continue
+            state["bad_run"] = 0
+            for g in opt.param_groups:
+                # warm-up from the start, or again from a restart without optimiser state (models.recover)
+                g["lr"] = a.lr * min(1.0, (state["step"] - state.get("warm_from", 0) + 1)
+                                     / state.get("warmup", a.warmup))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_([p for p in net.parameters() if p.requires_grad], 10.0)
+            opt.step()
+            state["step"] += 1
             state["pos"] += a.batch
-            bad_run = state.get("bad_run", 0) + 1
-            state["bad_run"], state["skipped_batches"] = bad_run, state.get("skipped_batches", 0) + 1
-            log(f"step {state['step']}: loss not finite ({parts}), batch skipped ({bad_run} in a row)")
-            if bad_run >= 20:
-                raise SystemExit("20 non-finite losses in a row: training diverged; not checkpointing")
-            continue
-        state["bad_run"] = 0
-        for g in opt.param_groups:
-            # warm-up from the start, or again from a restart without optimiser state (models.recover)
-            g["lr"] = a.lr * min(1.0, (state["step"] - state.get("warm_from", 0) + 1) / state.get("warmup", a.warmup))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_([p for p in net.parameters() if p.requires_grad], 10.0)
-        opt.step()
-        state["step"] += 1
-        state["pos"] += a.batch
-        state["samples_seen"] += a.batch
-        n_rate += a.batch
-        for k, v in parts.items():
-            sum_parts[k] = sum_parts.get(k, 0.0) + v
-        sum_parts["total"] = sum_parts.get("total", 0.0) + float(loss.detach())
-        if state["step"] % a.log_every == 0:
-            dt = time.perf_counter() - t_rate
-            steps_s = n_rate / a.batch / dt
-            left = min(a.steps - state["step"], (a.hours * 3600 - (time.perf_counter() - t_start)) * steps_s)
-            avg = " ".join(f"{k} {v / max(1, n_rate // a.batch):.4f}" for k, v in sum_parts.items())
-            log(f"step {state['step']}/{a.steps} epoch {state['epoch']} | {avg} | {steps_s:.2f} steps/s "
-                f"{n_rate / dt:.2f} samples/s | chunk ETA {left / max(steps_s, 1e-9) / 60:.0f} min")
-            t_rate, n_rate, sum_parts = time.perf_counter(), 0, {}
-        if state["step"] % a.val_every == 0:
-            run_validation()
-            t_rate, n_rate, sum_parts = time.perf_counter(), 0, {}
-        if time.perf_counter() - t_ckpt > a.ckpt_minutes * 60:
-            checkpoint()
-            t_ckpt = time.perf_counter()
-    checkpoint(" (end of chunk)")
-    return 0
+            state["samples_seen"] += a.batch
+            n_rate += a.batch
+            for k, v in parts.items():
+                sum_parts[k] = sum_parts.get(k, 0.0) + v
+            sum_parts["total"] = sum_parts.get("total", 0.0) + float(loss.detach())
+            if state["step"] % a.log_every == 0:
+                dt = time.perf_counter() - t_rate
+                steps_s = n_rate / a.batch / dt
+                left = min(a.steps - state["step"], (a.hours * 3600 - (time.perf_counter() - t_start)) * steps_s)
+                avg = " ".join(f"{k} {v / max(1, n_rate // a.batch):.4f}" for k, v in sum_parts.items())
+                log(f"step {state['step']}/{a.steps} epoch {state['epoch']} | {avg} | {steps_s:.2f} steps/s "
+                    f"{n_rate / dt:.2f} samples/s | chunk ETA {left / max(steps_s, 1e-9) / 60:.0f} min")
+                t_rate, n_rate, sum_parts = time.perf_counter(), 0, {}
+            if state["step"] % a.val_every == 0:
+                run_validation()
+                t_rate, n_rate, sum_parts = time.perf_counter(), 0, {}
+            if time.perf_counter() - t_ckpt > a.ckpt_minutes * 60:
+                checkpoint()
+                t_ckpt = time.perf_counter()
+    checkpoint(" (end of chunk)" if stop.signum is None else " (stopped)")
+    return stop.exit_code
 
 
 if __name__ == "__main__":

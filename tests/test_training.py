@@ -196,6 +196,36 @@ def test_training_run_hint_stage_validation_and_resume(synth_root, tmp_path):
     assert "resumed" in log and "samples/s" in log and "ETA" in log
 
 
+def test_sigterm_ends_the_chunk_with_a_checkpoint(synth_root, tmp_path):
+    """Stopping a run (Ctrl-C, SIGTERM) keeps the steps trained since the last periodic
+    checkpoint: the step in hand finishes, last.pt is written, the exit code says which signal."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "models.train", "--data", str(synth_root), "--out", str(out), "--batch", "2",
+           "--steps", "100000", "--val-every", "100000", "--log-every", "1", "--ckpt-minutes", "1000",
+           "--threads", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        t0 = time.time()
+        while not (out / "train.log").is_file() or "step 2/" not in (out / "train.log").read_text():
+            assert proc.poll() is None, proc.stdout.read()
+            assert time.time() - t0 < 240, "no training step within 240 s"
+            time.sleep(0.2)
+        assert not (out / "last.pt").exists()          # nothing saved yet: the periodic one is far off
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=120)
+    finally:
+        proc.kill()
+    log = (out / "train.log").read_text()
+    assert rc == 128 + signal.SIGTERM, log
+    assert "SIGTERM: stopping after this step" in log and "(stopped)" in log
+    ck = torch.load(out / "last.pt", weights_only=False)
+    assert ck["state"]["step"] >= 2 and ck["state"]["samples_seen"] == 2 * ck["state"]["step"]
+
+
 def test_freeze_norms_keeps_the_batchnorm_statistics_through_training_and_validation(synth_root, tmp_path):
     """`--freeze-norms`: the weights train but every BatchNorm's running statistics stay as they
     were, also after a validation in between (which must not put the norms back in train mode);
