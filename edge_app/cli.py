@@ -289,6 +289,8 @@ def cmd_eval_hints(args) -> int:
     if args.rooms is not None:
         if args.frames:
             raise ValueError("--frames takes one --dataset, not --rooms (--room-frames sets the rooms' length)")
+        if args.flat:
+            raise ValueError("--flat takes one --dataset, not --rooms")
         from .rooms_eval import format_rooms_probe_table, probe_rooms
         res = _with_rooms(args, lambda seeds, root: probe_rooms(
             model, seeds, root, args.wrong_scale, confs, args.room_frames,
@@ -297,7 +299,7 @@ def cmd_eval_hints(args) -> int:
         _write_json(args.json, res)
         return 0
     res = probe_hints(open_sequence(args.dataset), model, args.wrong_scale, confs, frames=args.frames,
-                      progress=None if args.quiet else _progress)
+                      progress=None if args.quiet else _progress, flat=args.flat)
     print(format_probe_table(res))
     _write_json(args.json, {"dataset": str(args.dataset), **res})
     return 0
@@ -559,6 +561,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wrong-scale", type=float, default=1.25, help="the wrong hints are the ground truth times and divided by this")
     p.add_argument("--confidences", default="0.05,0.5", help="comma-separated hint confidences in (0, 1]")
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--flat", action="store_true",
+                   help="also predict with the frame itself as every source (flat matching, no hint): the "
+                        "depth the model falls back on where matching says nothing")
     p.add_argument("--json", default=None)
 
     p = add(ev, "int8", cmd_eval_int8, "how far the int8 graphs' depth is from the fp32 graphs' on this CPU, "

@@ -12,6 +12,11 @@ A model that uses hints as the paper intends gets a lower error from a correct h
 none, and is hurt less by a wrong hint at low confidence than at high confidence. The map's
 hints are not used here: their quality depends on the model's own earlier predictions, which is
 what `edge-app eval model` measures.
+
+With `flat=True` one more case, "flat matching", predicts each keyframe without a hint and with
+the current frame itself as every source, at its own pose: every plane matches equally, so the
+depth is what the network falls back on where matching says nothing (the reference against
+which a hint, or a weak real match, moves it).
 """
 from __future__ import annotations
 
@@ -34,8 +39,12 @@ def _at_output(depth_hw: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
     return np.where(d > 0, d, 0).astype(np.float32)
 
 
-def case_names(confidences: Sequence[float] = DEFAULT_CONFIDENCES) -> list[str]:
-    return ["no hint"] + [f"{kind} @ {c:g}" for kind in ("correct", "far", "near") for c in confidences]
+FLAT = "flat matching"
+
+
+def case_names(confidences: Sequence[float] = DEFAULT_CONFIDENCES, flat: bool = False) -> list[str]:
+    return (["no hint"] + [f"{kind} @ {c:g}" for kind in ("correct", "far", "near") for c in confidences]
+            + ([FLAT] if flat else []))
 
 
 def keyframes_with_sources(seq, model: DepthModel, frames: Optional[int] = None,
@@ -62,24 +71,27 @@ def keyframes_with_sources(seq, model: DepthModel, frames: Optional[int] = None,
 
 def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
                 confidences: Sequence[float] = DEFAULT_CONFIDENCES, frames: Optional[int] = None,
-                progress: Optional[Callable] = None) -> dict:
+                progress: Optional[Callable] = None, flat: bool = False) -> dict:
     """{"cases": {name: mean metrics}, "wrong": {confidence: mean Abs Rel of far and near},
     "keyframes": n, ...} over the keyframes of `seq` (a
     dataset with ground-truth depth; the first `frames` frames if given). `progress` wraps the
-    frame loop (e.g. tqdm)."""
+    frame loop (e.g. tqdm). `flat` adds the "flat matching" case (module docstring)."""
     if wrong_scale <= 0 or not np.isfinite(wrong_scale):
         raise ValueError(f"wrong_scale must be a positive factor, got {wrong_scale}")
     if not confidences or any(not 0 < c <= 1 for c in confidences):
         raise ValueError(f"confidences must be in (0, 1], got {list(confidences)}")
-    names = case_names(confidences)
+    names = case_names(confidences, flat)
     per: dict[str, list] = {n: [] for n in names}
     for f, prep, feats, T, src_feats, src_poses in keyframes_with_sources(seq, model, frames, progress):
         gt_out = _at_output(f.depth_hw, model.output_wh)
         has = (gt_out > 0).astype(np.float32)
         hints = [(None, None)] + [(gt_out * s, has * np.float32(c))
                                   for s in (1.0, wrong_scale, 1.0 / wrong_scale) for c in confidences]
-        for name, (hd, hc) in zip(names, hints):
-            pred = model.predict(prep, feats, src_feats, T, src_poses, hd, hc)
+        for name, (hd, hc) in zip(names, hints + [(None, None)] * flat):
+            if name == FLAT:
+                pred = model.predict(prep, feats, [feats] * len(src_feats), T, [T] * len(src_poses), None, None)
+            else:
+                pred = model.predict(prep, feats, src_feats, T, src_poses, hd, hc)
             m = depth_metrics(f.depth_hw, pred)
             if m is not None:
                 per[name].append(m)

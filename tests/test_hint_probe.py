@@ -20,7 +20,7 @@ def room(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def probe(room):
-    return probe_hints(room, DepthModel(precision="int8"), wrong_scale=1.25, confidences=(0.05, 0.5))
+    return probe_hints(room, DepthModel(precision="int8"), wrong_scale=1.25, confidences=(0.05, 0.5), flat=True)
 
 
 def test_probe_predicts_the_keyframes_the_pipeline_predicts(room, probe):
@@ -28,7 +28,7 @@ def test_probe_predicts_the_keyframes_the_pipeline_predicts(room, probe):
     from edge_app.model_eval import evaluate_modes
     run = evaluate_modes(room, DepthModel(precision="int8"), ["no-hint"])[0]["mean"]
     c = probe["cases"]
-    assert list(c) == case_names((0.05, 0.5)) and probe["keyframes"] == run["frames"] >= 5
+    assert list(c) == case_names((0.05, 0.5), flat=True) and probe["keyframes"] == run["frames"] >= 5
     assert abs(c["no hint"]["abs_rel"] - run["abs_rel"]) < 1e-4      # float noise only
 
 
@@ -39,6 +39,15 @@ def test_hints_reach_the_model(probe):
     assert c["near @ 0.5"]["scale_pred_over_gt"] < c["far @ 0.5"]["scale_pred_over_gt"]
     assert set(probe["wrong"]) == {0.05, 0.5}
     assert probe["wrong"][0.5] == pytest.approx(0.5 * (c["far @ 0.5"]["abs_rel"] + c["near @ 0.5"]["abs_rel"]))
+
+
+def test_flat_matching_loses_what_matching_gives(probe):
+    """With the frame itself as every source, all planes match equally: on a rendered room, where
+    real matching works, the error rises above the no-hint case's (by a quarter at least), on the
+    same keyframes."""
+    c = probe["cases"]
+    assert c["flat matching"]["frames"] == c["no hint"]["frames"]
+    assert c["flat matching"]["abs_rel"] > 1.25 * c["no hint"]["abs_rel"]     # shipped: 1.59x on 40 frames
 
 
 def test_bad_probe_settings_name_the_problem(room):
@@ -52,9 +61,10 @@ def test_bad_probe_settings_name_the_problem(room):
 def test_cli_prints_the_table_and_writes_json(room, tmp_path):
     out = tmp_path / "probe.json"
     r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "hints", "--dataset", str(room.path),
-                        "--frames", "16", "--json", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+                        "--frames", "16", "--flat", "--json", str(out), "--quiet"], capture_output=True, text=True,
+                       timeout=300)
     assert r.returncode == 0, r.stderr
-    assert "correct @ 0.5" in r.stdout and "vs none" in r.stdout
+    assert "correct @ 0.5" in r.stdout and "vs none" in r.stdout and "flat matching" in r.stdout
     res = json.loads(out.read_text())
     assert res["cases"]["no hint"]["frames"] == res["keyframes"] >= 1
 

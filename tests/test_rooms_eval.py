@@ -35,6 +35,8 @@ def test_training_rooms_are_refused(tmp_path):
     assert r.returncode != 0 and "take one --dataset, not --rooms" in r.stderr
     r = _cli("eval", "hints", "--rooms", "27182", "--frames", "10", "--quiet")
     assert r.returncode != 0 and "--room-frames sets the rooms' length" in r.stderr
+    r = _cli("eval", "hints", "--rooms", "27182", "--flat", "--quiet")
+    assert r.returncode != 0 and "--flat takes one --dataset" in r.stderr
 
 
 def _result(no_hint, correct, wrong):
