@@ -87,11 +87,11 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
         has = (gt_out > 0).astype(np.float32)
         hints = [(None, None)] + [(gt_out * s, has * np.float32(c))
                                   for s in (1.0, wrong_scale, 1.0 / wrong_scale) for c in confidences]
-        for name, (hd, hc) in zip(names, hints + [(None, None)] * flat):
-            if name == FLAT:
-                pred = model.predict(prep, feats, [feats] * len(src_feats), T, [T] * len(src_poses), None, None)
-            else:
-                pred = model.predict(prep, feats, src_feats, T, src_poses, hd, hc)
+        runs = [(src_feats, src_poses, hd, hc) for hd, hc in hints]
+        if flat:
+            runs.append(([feats] * len(src_feats), [T] * len(src_poses), None, None))
+        for name, (sf, sp, hd, hc) in zip(names, runs, strict=True):
+            pred = model.predict(prep, feats, sf, T, sp, hd, hc)
             m = depth_metrics(f.depth_hw, pred)
             if m is not None:
                 per[name].append(m)

@@ -47,7 +47,7 @@ def test_flat_matching_loses_what_matching_gives(probe):
     same keyframes."""
     c = probe["cases"]
     assert c["flat matching"]["frames"] == c["no hint"]["frames"]
-    assert c["flat matching"]["abs_rel"] > 1.25 * c["no hint"]["abs_rel"]     # shipped: 1.59x (photo textures), 1.72x (procedural)
+    assert c["flat matching"]["abs_rel"] > 1.25 * c["no hint"]["abs_rel"]     # shipped: 1.51x (photo textures), 1.72x (procedural)
 
 
 def test_bad_probe_settings_name_the_problem(room):
