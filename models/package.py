@@ -207,6 +207,23 @@ def build_model_folder(net: DoubleTake, out: Path, calib_seqs: list, calib_sampl
     return manifest
 
 
+def run_network(run: Path, weights: str = "trained") -> tuple[DoubleTake, dict]:
+    """(network, checkpoint) of a run folder's last.pt: its trained weights, or with "ema" the
+    moving average that `models.train --ema` keeps beside them."""
+    ck = torch.load(Path(run) / "last.pt", map_location="cpu", weights_only=False)
+    net = DoubleTake(CONFIGS[ck["config"]])
+    if weights == "trained":
+        net.load_state_dict(ck["net"])
+    elif weights == "ema":
+        if "ema" not in ck or "ema_from" not in ck["state"]:
+            raise SystemExit(f"{run}/last.pt has no weight average: train with `models.train --ema DECAY`")
+        prefix = "module."
+        net.load_state_dict({k[len(prefix):]: v for k, v in ck["ema"].items() if k.startswith(prefix)})
+    else:
+        raise ValueError(f"weights: 'trained' or 'ema', got {weights!r}")
+    return net, ck
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", type=Path, help="training run folder (last.pt)")
@@ -215,6 +232,8 @@ def main(argv=None) -> int:
                          "benchmarks only, e.g. the paper-size model for `edge-app bench pipeline`)")
     ap.add_argument("--data", required=True, type=Path, help="synthetic root (calibration scenes)")
     ap.add_argument("--out", required=True, type=Path, help="model folder to write")
+    ap.add_argument("--weights", choices=("trained", "ema"), default="trained",
+                    help="the run's trained weights, or their moving average (a run with `models.train --ema`)")
     ap.add_argument("--calib-scenes", type=int, default=6, help="training scenes used for calibration")
     ap.add_argument("--calib-samples", type=int, default=48)
     a = ap.parse_args(argv)
@@ -228,10 +247,8 @@ def main(argv=None) -> int:
     elif a.run is None:
         raise SystemExit("give --run (a training run folder) or --untrained CONFIG")
     else:
-        ck = torch.load(a.run / "last.pt", map_location="cpu", weights_only=False)
-        cfg = CONFIGS[ck["config"]]
-        net = DoubleTake(cfg)
-        net.load_state_dict(ck["net"])
+        net, ck = run_network(a.run, a.weights)
+        cfg = net.cfg
     splits = json.loads((a.data / "splits.json").read_text())
     calib_seeds = splits["train"][:a.calib_scenes]
     seqs = [load_sequence(a.data / f"scene_{s:05d}", cfg.image_wh) for s in calib_seeds]
@@ -241,7 +258,9 @@ def main(argv=None) -> int:
                 "val_seeds": splits["val"], "extra_sequences": args.get("extra", "[]"),
                 "textures": "textures/permissive (no dtd10)", "lr": args.get("lr"),
                 "batch": args.get("batch"), "train_seconds": round(ck["state"]["train_seconds"]),
-                "hint_scenes": args.get("hint_scenes"), "train_only": args.get("train_only", "all")}
+                "hint_scenes": args.get("hint_scenes"), "train_only": args.get("train_only", "all"),
+                "weights": "trained" if a.weights == "trained" else
+                {"ema_decay": ck["ema_decay"], "ema_from_step": ck["state"]["ema_from"]}}
     if args.get("real_val") not in (None, "None"):
         # the run scored its checkpoints on this dataset (models.train --real-val): a checkpoint
         # chosen by that score was selected on it

@@ -7,7 +7,8 @@ Each RUN is a run folder (its `val.jsonl`, written by `models.train`) or a shipp
 Rows are steps, runs side by side at the same step; columns are the validations each record
 holds: synthetic rooms without a hint (`no_hint`), with the whole-sequence hint (`hint`) or
 the partial one (`hint_partial`), and the real dataset of `--real-val` (`real_<mode>`, with the
-median prediction / ground truth scale). Standard library only, so that it reads logs anywhere.
+median prediction / ground truth scale); a run with `--ema` has the same for its weight average
+(`ema_no_hint`, `ema_real_<mode>`, ...). Standard library only, so that it reads logs anywhere.
 """
 from __future__ import annotations
 
@@ -72,7 +73,7 @@ def table(histories: list[tuple[str, list[dict]]], metric: str = "abs_rel") -> t
     header = ["step", "run"]
     for c in cols:
         header.append(f"{c} {metric}")
-        if c.startswith("real_"):
+        if _is_real(c):
             header.append(f"{c} scale")
     rows = []
     keyed = [(r["step"], i, label, r) for i, (label, recs) in enumerate(histories) for r in recs]
@@ -81,10 +82,15 @@ def table(histories: list[tuple[str, list[dict]]], metric: str = "abs_rel") -> t
         for c in cols:
             v = r.get(c, {})
             row.append(_fmt(v.get(metric)))
-            if c.startswith("real_"):
+            if _is_real(c):
                 row.append(_fmt(v.get("scale_pred_over_gt"), 3))
         rows.append(row)
     return header, rows
+
+
+def _is_real(column: str) -> bool:
+    """A real-dataset column: `real_<mode>`, or the weight average's `ema_real_<mode>`."""
+    return column.startswith(("real_", "ema_real_"))
 
 
 def _fmt(v, digits: int = 4) -> str:

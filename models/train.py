@@ -16,6 +16,10 @@ the network is frozen (eval mode), and a keep term holds the Hint MLP's output o
 (|hint - plane| = -1) at its starting weights, so the no-hint depth stays that of the starting
 network while the network learns to read hints.
 
+`--ema DECAY` also keeps an exponential moving average of the weights (and BatchNorm statistics),
+scored at every validation beside the trained weights (`ema_*` records) and packaged with
+`models.package --weights ema`. The training itself is the same with or without it.
+
 `--hint-refresh-every N` makes the hints again from the current network once the ones in use
 are N steps old (a new `OUT/hints_stepS` folder; the old one can then be deleted).
 
@@ -42,6 +46,8 @@ import numpy as np
 import torch
 
 from edge_app.metrics import depth_metrics
+
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .data import HINT_FULL, HINT_NONE, HINT_PARTIAL, TrainSet, load_sequence
 from .hint_response import layers_from_state_dict, summary as hint_mlp_summary
@@ -224,6 +230,11 @@ def main(argv=None) -> int:
                     help="make the hints again from the current network when the hints in use are this many "
                          "steps old (0 = never): a network that has outgrown the one that made its hints "
                          "learns little from them. Idempotent across resumes")
+    ap.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                    help="also keep an exponential moving average of the weights with this decay per step, "
+                         "e.g. 0.998 (a horizon of about 500 steps; 0 = off). Why: the learning rate stays at "
+                         "its peak after the warm-up, and a run's 7-Scenes score moved .22-.28 between "
+                         "validations 500 steps apart; an average of the recent weights is the usual remedy")
     ap.add_argument("--camera-augment", action="store_true",
                     help="also blur and pixel noise (models.data._jitter); experimental, off by default")
     ap.add_argument("--scale-augment", default=None, metavar="LO,HI",
@@ -278,6 +289,8 @@ def main(argv=None) -> int:
                        lambda r, t: math.isfinite(r) and math.isfinite(t) and r >= 0 and t >= 0)
     if not 0.0 <= a.truth_hints <= 1.0:
         raise SystemExit(f"--truth-hints: a share in [0, 1], got {a.truth_hints}")
+    if not 0.0 <= a.ema < 1.0:
+        raise SystemExit(f"--ema: a decay in [0, 1) (0 = off), got {a.ema}")
 
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -301,6 +314,8 @@ def main(argv=None) -> int:
         p.requires_grad_(True)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=a.lr, weight_decay=1e-4)
     state = {"step": 0, "epoch": 0, "pos": 0, "hints": None, "samples_seen": 0, "train_seconds": 0.0}
+    # the average of the weights and buffers (torch's own EMA); its first update copies the network
+    ema = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(a.ema), use_buffers=True) if a.ema else None
     ck = a.out / CKPT
     if ck.is_file():
         saved = torch.load(ck, map_location=dev, weights_only=False)
@@ -317,6 +332,12 @@ def main(argv=None) -> int:
             state.update(warm_from=state["step"], warmup=a.warmup, pos=0, validate_start=True)
             state.pop("hint_mlp_anchor", None)      # a new fine-tune holds the weights it starts from
         log(f"resumed {ck} at step {state['step']}")
+        if ema is not None and saved.get("ema_decay") == a.ema:
+            ema.load_state_dict(saved["ema"])
+        elif ema is not None or "ema" in saved:      # a new average (its first update copies the network)
+            state.pop("ema_from", None)
+            log("weight average: " + (f"decay {a.ema} from here on" if ema is not None else "no longer kept")
+                + f" (the checkpoint's: {saved.get('ema_decay', 'none')})")
     state["train_only"] = a.train_only
     keep_anchor = None
     if hint_only:
@@ -402,11 +423,15 @@ def main(argv=None) -> int:
 
     def run_validation():
         t0 = time.perf_counter()
-        res = validate(net, val, dev, a.batch)       # leaves the network in the mode it found
-        if a.real_val is not None:
-            res.update(real_validation(net, a.real_val, train_seqs[:2], a.real_val_frames, real_val_modes))
+        res = {}
+        for prefix, n in [("", net)] + ([("ema_", ema.module)] if state.get("ema_from") is not None else []):
+            r = validate(n, val, dev, a.batch)           # leaves the network in the mode it found
+            if a.real_val is not None:
+                r.update(real_validation(n, a.real_val, train_seqs[:2], a.real_val_frames, real_val_modes))
+            res.update({prefix + k: v for k, v in r.items()})
         rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
                "hint_stage": state["hints"] is not None, "train_only": a.train_only, **res,
+               **({"ema_decay": a.ema, "ema_from": state["ema_from"]} if "ema_no_hint" in res else {}),
                "hint_mlp": hint_mlp_summary(layers_from_state_dict(
                    {k: v for k, v in net.state_dict().items() if k.startswith("hint_mlp.")}))}
         with open(a.out / "val.jsonl", "a") as f:
@@ -424,8 +449,9 @@ def main(argv=None) -> int:
     def checkpoint(tag=""):
         state["train_seconds"] += time.perf_counter() - checkpoint.t
         checkpoint.t = time.perf_counter()
+        extra = {"ema": ema.state_dict(), "ema_decay": a.ema} if ema is not None else {}
         save_ckpt(ck, {"config": cfg.name, "net": net.state_dict(), "opt": opt.state_dict(), "state": state,
-                       "args": {k: str(v) for k, v in vars(a).items()}})
+                       "args": {k: str(v) for k, v in vars(a).items()}, **extra})
         log(f"checkpoint {ck} at step {state['step']}{tag}")
     checkpoint.t = time.perf_counter()
 
@@ -487,6 +513,9 @@ def main(argv=None) -> int:
             torch.nn.utils.clip_grad_norm_([p for p in net.parameters() if p.requires_grad], 10.0)
             opt.step()
             state["step"] += 1
+            if ema is not None:
+                ema.update_parameters(net)
+                state.setdefault("ema_from", state["step"])
             state["pos"] += a.batch
             state["samples_seen"] += a.batch
             n_rate += a.batch

@@ -248,6 +248,44 @@ def test_freeze_norms_keeps_the_batchnorm_statistics_through_training_and_valida
     assert not torch.equal(plain["image.stages.0.n1.weight"], frozen["net"]["image.stages.0.n1.weight"])
 
 
+def test_ema_keeps_a_moving_average_that_is_scored_resumed_and_packaged(synth_root, tmp_path):
+    """`--ema D`: the first step copies the network, each later one moves the average 1 - D of
+    the way to the trained weights (buffers too), across a resume; validation scores both, and
+    `models.package --weights ema` ships the average."""
+    from models.package import main as package, run_network
+    from models.train import main
+    out = tmp_path / "run"
+    base = ["--data", str(synth_root), "--out", str(out), "--batch", "2", "--val-samples", "2",
+            "--log-every", "1", "--threads", "2"]
+    assert main(base + ["--steps", "1", "--val-every", "100", "--ema", "0.75"]) == 0
+    ck1 = torch.load(out / "last.pt", weights_only=False)
+    assert all(torch.equal(ck1["ema"]["module." + k], v) for k, v in ck1["net"].items())
+    assert main(base + ["--steps", "2", "--val-every", "2", "--ema", "0.75"]) == 0
+    ck2 = torch.load(out / "last.pt", weights_only=False)
+    assert ck2["state"]["ema_from"] == 1 and ck2["ema_decay"] == 0.75
+    floats = [k for k, v in ck2["net"].items() if v.is_floating_point()]
+    assert any(k.endswith("running_mean") for k in floats)
+    for k in floats:
+        want = 0.75 * ck1["net"][k] + 0.25 * ck2["net"][k]
+        assert torch.allclose(ck2["ema"]["module." + k], want, atol=1e-6), k
+    assert not torch.equal(ck2["ema"]["module.heads.3.weight"], ck2["net"]["heads.3.weight"])
+    rec = [json.loads(x) for x in (out / "val.jsonl").read_text().splitlines()][-1]
+    assert rec["step"] == 2 and rec["ema_from"] == 1 and {"no_hint", "ema_no_hint"} <= set(rec)
+    assert rec["ema_no_hint"]["abs_rel"] != rec["no_hint"]["abs_rel"]      # another network was scored
+    net, _ = run_network(out, "ema")
+    assert all(torch.equal(v, ck2["ema"]["module." + k]) for k, v in net.state_dict().items())
+    assert package(["--run", str(out), "--data", str(synth_root), "--out", str(tmp_path / "m"), "--weights", "ema",
+                    "--calib-scenes", "1", "--calib-samples", "2"]) == 0
+    manifest = json.loads((tmp_path / "m" / "manifest.json").read_text())
+    assert manifest["training"]["weights"] == {"ema_decay": 0.75, "ema_from_step": 1}
+    with pytest.raises(SystemExit, match="--ema"):
+        main(base + ["--steps", "3", "--ema", "1.0"])
+    assert main(base + ["--steps", "3", "--val-every", "100"]) == 0      # without --ema: dropped, said so
+    assert "no longer kept" in (out / "train.log").read_text()
+    with pytest.raises(SystemExit, match="no weight average"):
+        run_network(out, "ema")
+
+
 def test_hint_mlp_fine_tune_moves_only_the_hint_mlp(synth_root, tmp_path):
     """`--train-only hint-mlp` continues a run with every weight but the Hint MLP's frozen, scores
     its starting point first, samples only hinted sequences, and logs the keep term."""
