@@ -18,7 +18,8 @@
 # DEVICE (cuda), RAYCASTER (torch-cuda), WORK (/tmp/devtrain), PYTHON (python3), INSET_BAKE (1: the
 # rooms of generator 1.2 without the dark creases of the shipped model's training rooms; 0: as those),
 # LOOK_AROUND (0.25: the share of path legs that turn from almost the same spot, `models.scenes
-# --look-around`; 0: the shipped model's plain paths). The defaults render the rooms of the CPU run
+# --look-around`; 0: the shipped model's plain paths), EMA (unset: off; e.g. 0.998, `models.train --ema`;
+# the weight average makes last.pt 9.5 MB larger, which a resumed run carries too). The defaults render the rooms of the CPU run
 # started on 2026-12-18 (/tmp/s15/runL there), so that `prepare RUN` can resume it here.
 # A CPU rehearsal here:
 #   OUT=/tmp/o PYTHON=.venv/bin/python DEVICE=cpu RAYCASTER=open3d ROOMS=2 VAL=1 FRAMES=14 BATCH=2 WORKERS=2 \
@@ -75,7 +76,8 @@ PY
   hours=$("$PY" -c "print(max(0.01, ($(left) - 45) / 3600))")
   "$PY" -m models.train --config edge --data "$WORK/rooms" --out "$WORK/run" --device "$DEVICE" \
     --batch "$BATCH" --lr "$LR" --loader-workers "$WORKERS" --hours "$hours" --steps 1000000 \
-    --hint-from 1000000000 --val-every 500 --ckpt-minutes 3 --log-every 50 || echo "training exited with $?"
+    --hint-from 1000000000 --val-every 500 --ckpt-minutes 3 --log-every 50 ${EMA:+--ema "$EMA"} \
+    || echo "training exited with $?"
   [ -f "$WORK/run/last.pt" ] || { echo "train: no checkpoint was written" >&2; exit 1; }
   cp "$WORK/run/train.log" "$OUT/train.log"
   [ -f "$WORK/run/val.jsonl" ] && cp "$WORK/run/val.jsonl" "$OUT/val.jsonl"
