@@ -18,9 +18,10 @@
 # DEVICE (cuda), RAYCASTER (torch-cuda), WORK (/tmp/devtrain), PYTHON (python3), INSET_BAKE (1: the
 # rooms of generator 1.2 without the dark creases of the shipped model's training rooms; 0: as those),
 # LOOK_AROUND (0.25: the share of path legs that turn from almost the same spot, `models.scenes
-# --look-around`; 0: the shipped model's plain paths), EMA (unset: off; e.g. 0.998, `models.train --ema`;
-# the weight average makes last.pt 9.5 MB larger, which a resumed run carries too). The defaults render the rooms of the CPU run
-# started on 2026-12-18 (/tmp/s15/runL there), so that `prepare RUN` can resume it here.
+# --look-around`; 0: the shipped model's plain paths), EMA (unset: off; e.g. 0.998, `models.train
+# --ema`; the weight average makes last.pt 9.5 MB larger, which a resumed run carries too). The
+# defaults render the rooms of the CPU run started on 2026-12-18 (/tmp/s15/runL there), so that
+# `prepare RUN` can resume it here.
 # A CPU rehearsal here:
 #   OUT=/tmp/o PYTHON=.venv/bin/python DEVICE=cpu RAYCASTER=open3d ROOMS=2 VAL=1 FRAMES=14 BATCH=2 WORKERS=2 \
 #     bash models/device_train.sh train

@@ -238,6 +238,8 @@ def main(argv=None) -> int:
     ap.add_argument("--calib-samples", type=int, default=48)
     a = ap.parse_args(argv)
 
+    if a.untrained and a.weights != "trained":
+        raise SystemExit("--weights ema needs --run (an untrained network has no weight average)")
     if a.untrained:
         torch.manual_seed(0)
         cfg = CONFIGS[a.untrained]

@@ -44,10 +44,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from edge_app.metrics import depth_metrics
-
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from .data import HINT_FULL, HINT_NONE, HINT_PARTIAL, TrainSet, load_sequence
 from .hint_response import layers_from_state_dict, summary as hint_mlp_summary

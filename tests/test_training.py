@@ -280,6 +280,8 @@ def test_ema_keeps_a_moving_average_that_is_scored_resumed_and_packaged(synth_ro
     assert manifest["training"]["weights"] == {"ema_decay": 0.75, "ema_from_step": 1}
     with pytest.raises(SystemExit, match="--ema"):
         main(base + ["--steps", "3", "--ema", "1.0"])
+    with pytest.raises(SystemExit, match="--weights ema needs --run"):
+        package(["--untrained", "edge", "--data", str(synth_root), "--out", str(tmp_path / "u"), "--weights", "ema"])
     assert main(base + ["--steps", "3", "--val-every", "100"]) == 0      # without --ema: dropped, said so
     assert "no longer kept" in (out / "train.log").read_text()
     with pytest.raises(SystemExit, match="no weight average"):
