@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel
 
 from edge_app.depth_model import MANIFEST, MANIFEST_FORMAT, MANIFEST_VERSION, sha256_file, sweep_inputs
 from edge_app.machine import machine_info
@@ -217,8 +218,9 @@ def run_network(run: Path, weights: str = "trained") -> tuple[DoubleTake, dict]:
     elif weights == "ema":
         if "ema" not in ck or "ema_from" not in ck["state"]:
             raise SystemExit(f"{run}/last.pt has no weight average: train with `models.train --ema DECAY`")
-        prefix = "module."
-        net.load_state_dict({k[len(prefix):]: v for k, v in ck["ema"].items() if k.startswith(prefix)})
+        avg = AveragedModel(net, use_buffers=True)      # the wrapper `models.train` saved
+        avg.load_state_dict(ck["ema"])
+        net = avg.module
     else:
         raise ValueError(f"weights: 'trained' or 'ema', got {weights!r}")
     return net, ck

@@ -423,14 +423,15 @@ def main(argv=None) -> int:
     def run_validation():
         t0 = time.perf_counter()
         res = {}
-        for prefix, n in [("", net)] + ([("ema_", ema.module)] if state.get("ema_from") is not None else []):
+        scored_ema = state.get("ema_from") is not None        # the average exists once it has had a step
+        for prefix, n in [("", net)] + ([("ema_", ema.module)] if scored_ema else []):
             r = validate(n, val, dev, a.batch)           # leaves the network in the mode it found
             if a.real_val is not None:
                 r.update(real_validation(n, a.real_val, train_seqs[:2], a.real_val_frames, real_val_modes))
             res.update({prefix + k: v for k, v in r.items()})
         rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
                "hint_stage": state["hints"] is not None, "train_only": a.train_only, **res,
-               **({"ema_decay": a.ema, "ema_from": state["ema_from"]} if "ema_no_hint" in res else {}),
+               **({"ema_decay": a.ema, "ema_from": state["ema_from"]} if scored_ema else {}),
                "hint_mlp": hint_mlp_summary(layers_from_state_dict(
                    {k: v for k, v in net.state_dict().items() if k.startswith("hint_mlp.")}))}
         with open(a.out / "val.jsonl", "a") as f:

@@ -318,16 +318,23 @@ def test_hint_mlp_fine_tune_moves_only_the_hint_mlp(synth_root, tmp_path):
 def test_real_validation_scores_the_packaged_int8_model_and_the_manifest_says_so(synth_root, tmp_path):
     """`--real-val DATASET`: every validation also exports and quantises the network and scores
     it without hints through the runtime pipeline on that dataset (here a rendered room stands
-    in for the 7-Scenes frames); `models.package` then names the dataset in the manifest."""
+    in for the 7-Scenes frames); `models.package` then names the dataset in the manifest. With
+    `--ema` the weight average is scored there too, and `models.runlog` shows its scale."""
+    from models import runlog
     from models.package import main as package
     from models.train import main
     out = tmp_path / "run"
     assert main(["--data", str(synth_root), "--out", str(out), "--batch", "2", "--steps", "2",
                  "--val-every", "2", "--val-samples", "2", "--log-every", "1", "--threads", "2",
-                 "--real-val", str(synth_root / "scene_09000")]) == 0
+                 "--real-val", str(synth_root / "scene_09000"), "--ema", "0.5"]) == 0
     rec = [json.loads(x) for x in (out / "val.jsonl").read_text().splitlines()][-1]
     real = rec["real_no_hint"]
     assert real["frames"] >= 1 and 0 < real["abs_rel"] < 10 and real["scale_pred_over_gt"] > 0
+    ema_real = rec["ema_real_no_hint"]
+    assert ema_real["frames"] == real["frames"] and ema_real["abs_rel"] != real["abs_rel"]
+    header, rows = runlog.table([runlog.read_history(out)])
+    col = header.index("ema_real_no_hint scale")
+    assert rows[-1][col] == f"{ema_real['scale_pred_over_gt']:.3f}"
     assert "real_no_hint: abs_rel" in (out / "train.log").read_text()
     assert package(["--run", str(out), "--data", str(synth_root), "--out", str(tmp_path / "m"),
                     "--calib-scenes", "1", "--calib-samples", "2"]) == 0
