@@ -10,6 +10,11 @@ from pathlib import Path
 
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
+REFINE_POSES_HELP = ("check each source's pose relative to the keyframe against the images (ORB, epipolar) and, "
+                     "where they disagree, refine it: pnp (the default) against the source's own predicted depth, "
+                     "or epipolar (rotation and direction from the matches); the keyframes' own poses stay as "
+                     "given (edge_app.source_poses)")
+
 
 def _size(text: str) -> tuple[int, int]:
     try:
@@ -133,7 +138,7 @@ def cmd_run(args) -> int:
                               progress=None if args.quiet else _progress, hint_band_px=args.hint_band,
                               relocalise=not args.same_world, marker=marker, landmarks=not args.no_landmarks,
                               align_in_line=args.align_in_line, revise_in_line=args.revise_in_line,
-                              on_keyframe=None if sender is None else
+                              refine_poses=args.refine_poses, on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
         if sender is not None:
@@ -238,8 +243,8 @@ def cmd_eval_model(args) -> int:
     from .depth_model import DepthModel
     from .model_eval import evaluate_modes, format_modes_table
     model = DepthModel(args.model, args.precision, threads=args.threads)
-    if args.record and args.hint_band:
-        raise ValueError("--record stores the pipeline's default renderer's figures: leave --hint-band out")
+    if args.record and (args.hint_band or args.refine_poses):
+        raise ValueError("--record stores the default pipeline's figures: leave --hint-band and --refine-poses out")
     if args.rooms is not None:
         if args.record or args.consistency or args.keep or args.frames:
             raise ValueError("--record, --consistency, --keep and --frames take one --dataset, not --rooms "
@@ -247,15 +252,21 @@ def cmd_eval_model(args) -> int:
         from .rooms_eval import evaluate_rooms, format_rooms_modes_table
         res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
             model, seeds, root, args.modes.split(","), args.room_frames,
-            progress=None if args.quiet else _progress, log=_log(args), hint_band_px=args.hint_band))
+            progress=None if args.quiet else _progress, log=_log(args), hint_band_px=args.hint_band,
+            refine_poses=args.refine_poses))
         print(format_rooms_modes_table(res))
         _write_json(args.json, res)
         return 0
     seq = open_sequence(args.dataset)
     results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else _progress,
-                             frames=args.frames, out_dir=args.keep, hint_band_px=args.hint_band)
+                             frames=args.frames, out_dir=args.keep, hint_band_px=args.hint_band,
+                             refine_poses=args.refine_poses)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"
-                             + (f", hints withheld within {args.hint_band} px of depth edges" if args.hint_band else "")))
+                             + (f", hints withheld within {args.hint_band} px of depth edges" if args.hint_band else "")
+                             + (f", source poses refined ({args.refine_poses})" if args.refine_poses else "")))
+    if args.refine_poses:
+        print("source poses: " + "; ".join(f"{r['mode']}: " + ", ".join(f"{k} {v}" for k, v in r.get("source_poses", {}).items())
+                                            for r in results))
     extra = {}
     if args.consistency:
         from .consistency import check_consistency
@@ -272,7 +283,7 @@ def cmd_eval_model(args) -> int:
         extra = {"consistency": {"flagged": cons["flagged"], "geometry_abs_rel": cons["geometry_abs_rel"],
                                  "split": split}}
     _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "hint_band_px": args.hint_band,
-                            "results": results, **extra})
+                            "refine_poses": args.refine_poses, "results": results, **extra})
     if args.record:
         from .model_eval import record_in_manifest
         key = record_in_manifest(args.model, args.record, args.precision, results, str(args.dataset))
@@ -546,6 +557,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--hint-band", type=int, default=0,
                    help="withhold hints within N px of depth edges, as `run --hint-band` (0: the paper's renderer)")
+    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=("pnp", "epipolar"), default=None,
+                   help=REFINE_POSES_HELP)
     p.add_argument("--consistency", action="store_true",
                    help="also score each mode separately over the keyframes whose images agree with the "
                         "ground truth and poses and over those `eval consistency` flags")
@@ -607,6 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", default="", help="simulated-camera faults, e.g. drop=0.05,nan_pose=0.02")
     p.add_argument("--seed", type=int, default=0, help="fault seed")
     p.add_argument("--hint-band", type=int, default=0, help="withhold hints within N px of depth edges")
+    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=("pnp", "epipolar"), default=None,
+                   help=REFINE_POSES_HELP)
     p.add_argument("--same-world", action="store_true",
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")

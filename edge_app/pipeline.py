@@ -1,7 +1,10 @@
 """The pipeline: frames in, keyframes chosen, hints rendered, depth predicted, fused, results out.
 
-source -> `KeyframeBuffer` -> `TsdfMap.render` (hint) -> `DepthModel` -> `TsdfMap.integrate`.
-This is the only module that knows all of them. Modes (DESIGN.md §3):
+source -> `KeyframeBuffer` -> [`SourcePoseRefiner`] -> `TsdfMap.render` (hint) -> `DepthModel` ->
+`TsdfMap.integrate`. This is the only module that knows all of them. With a `pose_refiner`
+(`edge_app.source_poses`), each source's pose relative to the keyframe is checked against the
+images and, where they disagree, refined against the source's own predicted depth before the
+model sees it; the keyframes' own poses stay as given. Modes (DESIGN.md §3):
 - `incremental`: the hint is rendered from the TSDF built so far in this run;
 - `revisit`: the hint comes from a stored map; new predictions are fused into it with conflict
   decay, so where the scene changed they win. With an `aligner` (a `RevisitAligner` on the
@@ -40,8 +43,8 @@ MODES = ("incremental", "revisit", "offline", "no-hint")
 HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIGN.md §3); revisit and
                                 # offline hint from a whole earlier pass, like the training's full-TSDF hints
 REVISIT_CONFLICT_DECAY = 0.5    # revisit: stored weight x this where a new observation disagrees
-STAGES = ("decode", "keyframe", "hint_render", "encoder", "predict", "fusion", "landmarks", "visual", "relocalise",
-          "marker", "revise", "save")
+STAGES = ("decode", "keyframe", "source_poses", "hint_render", "encoder", "predict", "fusion", "landmarks", "visual",
+          "relocalise", "marker", "revise", "save")
 
 
 @dataclass
@@ -66,6 +69,7 @@ class PipelineStats:
     timings_ms: dict = field(default_factory=dict)     # stage -> list of ms
     keyframe_total_ms: list = field(default_factory=list)
     hint_coverage: list = field(default_factory=list)  # per predicted keyframe, 0..1
+    source_poses: dict = field(default_factory=dict)   # `SourceCheck.status` -> sources (with a pose refiner)
 
     def add_time(self, stage: str, ms: float) -> None:
         self.timings_ms.setdefault(stage, []).append(ms)
@@ -81,7 +85,19 @@ class PipelineStats:
             out["per_keyframe_ms"] = st(self.keyframe_total_ms)
         if self.hint_coverage:
             out["hint_coverage_mean"] = float(np.mean(self.hint_coverage))
+        if self.source_poses:
+            out["source_poses"] = dict(sorted(self.source_poses.items()))
         return out
+
+
+@dataclass
+class _Source:
+    """What the keyframe buffer keeps of a frame for use as a source: encoder features and,
+    with a pose refiner, its ORB features and (once predicted) its depth with K."""
+    feats_chw: np.ndarray
+    features: object = None          # visual_reloc.FrameFeatures
+    depth_hw: Optional[np.ndarray] = None
+    K_33: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -91,6 +107,7 @@ class _KF:
     world_T_cam: np.ndarray
     prep: Prepared
     feats_chw: np.ndarray
+    source: Optional[_Source] = None
 
 
 class DepthPipeline:
@@ -101,7 +118,7 @@ class DepthPipeline:
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
                  keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
                  stored_markers: Optional[dict] = None, landmarks=None, landmarks_alongside: bool = True,
-                 revise_in_line: bool = False):
+                 revise_in_line: bool = False, pose_refiner=None):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -145,6 +162,7 @@ class DepthPipeline:
         self.landmarks = landmarks
         self.landmarks_alongside = landmarks_alongside
         self._landmark_jobs: deque = deque()    # Futures, in the order submitted (and run: one worker)
+        self.pose_refiner = pose_refiner        # optional `source_poses.SourcePoseRefiner` (stage "source_poses")
 
     @property
     def revisions_due(self) -> int:
@@ -208,15 +226,21 @@ class DepthPipeline:
         feats = self.model.encode(prep)
         t["encoder"] = (time.perf_counter() - t0) * 1000
         st.add_time("encoder", t["encoder"])        # every encode counts, padding frames too
+        item = _Source(feats)
         if not is_kf:                   # only kept to pad the sources of the first keyframes
-            self.buffer.pad(T, feats, self.model.sources)
+            self.buffer.pad(T, item, self.model.sources)     # (unchecked: no features, no depth)
             return None
         st.keyframes += 1
         t0 = time.perf_counter()
-        sources = self.buffer.take(frame.frame_id, T, feats, self.model.sources)
+        sources = self.buffer.take(frame.frame_id, T, item, self.model.sources)
         if self.keep_keyframes:
-            self.kept.append(_KF(frame.frame_id, T, prep, feats))
+            self.kept.append(_KF(frame.frame_id, T, prep, feats, item))
         t["keyframe"] += (time.perf_counter() - t0) * 1000
+        if self.pose_refiner is not None:       # every keyframe: later ones check against it
+            t0 = time.perf_counter()
+            item.features = self.pose_refiner.features(frame.rgb_hw3, frame.K_33, T)
+            sources = [(self._source_pose(item, p, s), s) for p, s in sources]
+            t["source_poses"] = (time.perf_counter() - t0) * 1000
         background = False
         if self.landmarks is not None:          # every keyframe, also one without sources yet
             if not self.landmarks_alongside:
@@ -228,11 +252,12 @@ class DepthPipeline:
             if not sources:
                 st.no_sources += 1
                 return None
-            src_poses, src_feats = [p for p, _ in sources], [x for _, x in sources]
+            src_poses, src_feats = [p for p, _ in sources], [x.feats_chw for _, x in sources]
             kf = self._predict(frame.frame_id, prep, feats, T, src_feats, src_poses,
                                hint=self.mode != "no-hint" and self.map_T_session is not None,
                                min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed
                                else 0.0, t=t)
+            item.depth_hw, item.K_33 = kf.depth_hw, kf.K_33     # for the keyframes that take it as a source
             self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))
         finally:
             if background:                      # made while the next frames come in
@@ -246,6 +271,17 @@ class DepthPipeline:
         st.keyframe_total_ms.append((time.perf_counter() - t_start) * 1000)
         st.hint_coverage.append(kf.hint_coverage)
         return kf
+
+    def _source_pose(self, cur: _Source, world_T_src: np.ndarray, src: _Source) -> np.ndarray:
+        """The source's pose as the depth model is to see it for this keyframe (counted by
+        outcome in `stats.source_poses`); padding frames have no features and stay as given."""
+        if src.features is None:
+            status, pose = "unchecked", world_T_src
+        else:
+            pose, check = self.pose_refiner.refine(cur.features, src.features, src.depth_hw, src.K_33)
+            status = check.status
+        self.stats.source_poses[status] = self.stats.source_poses.get(status, 0) + 1
+        return pose
 
     def _predict(self, frame_id, prep, feats, T, src_feats, src_poses, hint: bool, min_conf: float, t: dict,
                  hint_map: Optional[TsdfMap] = None) -> Keyframe:
@@ -400,21 +436,23 @@ class DepthPipeline:
 
 
 def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Callable[[str], None]] = None,
-                hint_band_px: int = 0) -> tuple[list[Keyframe], "DepthPipeline", "DepthPipeline"]:
+                hint_band_px: int = 0, pose_refiner=None) -> tuple[list[Keyframe], "DepthPipeline", "DepthPipeline"]:
     """Offline two-pass mode. Pass 1: the no-hint pipeline over all frames, building a TSDF.
     Pass 2: every keyframe again, with the pass-1 TSDF as the hint (no confidence threshold:
     the whole sequence is fused) and its sources chosen among all other keyframes, past and
     future; prepared images and encoder features come from pass 1. Pass-2 predictions are
     fused into a new TSDF (the run's map). Returns the pass-2 keyframes, the pass-1 pipeline
-    (pass-1 timings, its TSDF) and the pass-2 pipeline (pass-2 timings, the run's TSDF)."""
-    p1 = DepthPipeline(model, "no-hint", keep_keyframes=True, hint_band_px=hint_band_px)
+    (pass-1 timings, its TSDF) and the pass-2 pipeline (pass-2 timings, the run's TSDF).
+    With a `pose_refiner` both passes check their sources' poses, pass 2 against pass 1's depth."""
+    p1 = DepthPipeline(model, "no-hint", keep_keyframes=True, hint_band_px=hint_band_px, pose_refiner=pose_refiner)
     for f in frames:
         p1.process(f)
     if on_pass:
         on_pass("pass 2")
     kfs = p1.kept
     out = []
-    p2 = DepthPipeline(model, "incremental", hint_band_px=hint_band_px)   # its TSDF collects pass 2
+    p2 = DepthPipeline(model, "incremental", hint_band_px=hint_band_px,   # its TSDF collects pass 2
+                       pose_refiner=pose_refiner)
     for i, k in enumerate(kfs):
         others = [j for j in range(len(kfs)) if j != i]
         if not others:
@@ -424,8 +462,13 @@ def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Ca
         order = sorted(others, key=lambda j: source_penalty(k.world_T_cam, kfs[j].world_T_cam))
         src = [order[n % len(order)] for n in range(model.sources)]
         t["keyframe"] = (time.perf_counter() - t0) * 1000
+        poses = [kfs[j].world_T_cam for j in src]
+        if pose_refiner is not None:
+            t0 = time.perf_counter()
+            poses = [p2._source_pose(k.source, kfs[j].world_T_cam, kfs[j].source) for j in src]
+            t["source_poses"] = (time.perf_counter() - t0) * 1000
         kf = p2._predict(k.frame_id, k.prep, k.feats_chw, k.world_T_cam, [kfs[j].feats_chw for j in src],
-                         [kfs[j].world_T_cam for j in src], hint=True, min_conf=0.0, t=t, hint_map=p1.tsdf)
+                         poses, hint=True, min_conf=0.0, t=t, hint_map=p1.tsdf)
         p2._fuse(kf, t)
         for name, v in t.items():
             p2.stats.add_time(name, v)

@@ -83,7 +83,8 @@ def timing_table(summary: dict) -> str:
 def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, store: MapStore,
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
                 hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None,
-                landmarks: bool = True, align_in_line: bool = False, revise_in_line: bool = False) -> dict:
+                landmarks: bool = True, align_in_line: bool = False, revise_in_line: bool = False,
+                refine_poses: Optional[str] = None) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
@@ -107,6 +108,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     `revise_in_line`: once a revisit is aligned, predict all the keyframes kept from before it
     again in the keyframe that brought the acceptance (0.6-1.1 s there in the 7-Scenes revisit).
     Default: one in each following frame that is not a keyframe.
+    `refine_poses` ("pnp" or "epipolar", None = off): check each source's pose relative to the
+    keyframe against the images and refine it that way where they disagree
+    (`edge_app.source_poses`; stage "source_poses").
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
@@ -155,12 +159,17 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     if landmarks and mode != "offline" and location is not None:
         from .visual_reloc import LandmarkBuilder
         builder = LandmarkBuilder()
+    refiner = None
+    if refine_poses:
+        from .source_poses import SourcePoseConfig, SourcePoseRefiner
+        refiner = SourcePoseRefiner(SourcePoseConfig(method=refine_poses))
     t_start = time.perf_counter()
     src = timed(frames)
     if progress is not None:
         src = progress(src, total=len(frames) if hasattr(frames, "__len__") else None, desc=mode)
     if mode == "offline":
-        kfs, p1, pipe = run_offline(src, model, on_pass=lambda s: log(f"offline: {s}"), hint_band_px=hint_band_px)
+        kfs, p1, pipe = run_offline(src, model, on_pass=lambda s: log(f"offline: {s}"), hint_band_px=hint_band_px,
+                                   pose_refiner=refiner)
         for kf in kfs:
             outputs.add(kf)
             if on_keyframe is not None:
@@ -200,7 +209,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                     f"{time.perf_counter() - t0:.1f} s); no hints until an alignment is accepted")
         pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
                              stored_markers=stored_markers if relocalise else None, landmarks=builder,
-                             landmarks_alongside=not align_in_line, revise_in_line=revise_in_line)
+                             landmarks_alongside=not align_in_line, revise_in_line=revise_in_line,
+                             pose_refiner=refiner)
         reloc_wall_s = None
 
         def drain(at_end: bool = False) -> None:

@@ -1,0 +1,242 @@
+"""Source poses checked against the images, and refined where they disagree (issue 4).
+
+Why: the cost volume needs each source's pose relative to the keyframe to a fraction of a
+pixel, and the poses given (VIO on the OAK, a dataset's own trajectory) are not always that
+good. On the 7-Scenes dev frames the images of 4 of the 15 keyframes agree with a depth
+1.18-1.38x the ground truth through their poses (`edge-app eval consistency`), and a network
+that reads its cost volume correctly is that far off there.
+
+- **Check** (needs no depth): ORB features of the keyframe and the source (the landmarks'
+  features, `visual_reloc.extract_features`) are matched; an essential matrix fitted to the
+  matches (OpenCV's USAC: 1.3 ms per source, its classic RANSAC 7-30 ms) picks the inliers.
+  Their median Sampson distance under the *given* relative pose is compared with that under
+  the fitted matrix. (A fundamental matrix was tried first: on a rendered room with exact
+  poses its inliers held matches that only a wrong geometry explains, in 3 of 36 checks.) The given pose is kept unless it is above
+  `max_epipolar_px` and `epipolar_ratio` times the fitted one: where the poses are exact the
+  two are alike (0.1-0.3 px on rendered rooms), on 7-Scenes the given poses are 0.3-4 px off.
+- **Refine** (only where the check fails), `method`:
+  - "pnp" (the default): PnP RANSAC and Levenberg-Marquardt of the keyframe against the
+    source's matched features, lifted to 3D with the source keyframe's own predicted depth (the
+    model's earlier output). Why only where the check fails: that depth carries the model's own
+    scale error, which PnP turns into the pose; refining every source took a rendered room with
+    exact poses from Abs Rel .098 to .24.
+  - "epipolar": the given pose's rotation and translation direction moved to minimise the
+    Sampson distances (`epipolar_refine`), its baseline length kept; needs no depth.
+  Either pose is used only if the images agree with it (the same test) at least twice as well as
+  with the given one, and if it moved the source by no more than a VIO error could
+  (`max_rotation_change_deg`, `max_translation_change`). What each did (README, "Source poses"):
+  on the 7-Scenes dev frames "pnp" mends most of the 4 keyframes whose poses disagree with their
+  images and leaves the others as they were, while "epipolar" makes the others worse (Kinect
+  colour images: lens distortion is not modelled, so even good poses miss the epipolar lines
+  by about a pixel); after a 2-3 degree jump of a rendered room's trajectory "epipolar" mends
+  the keyframes just after it and "pnp" does not.
+
+Only the relative poses the depth model sees change; the keyframe's own pose (hints, fusion,
+landmarks) stays as given. OpenCV does the features, matching, essential matrix and PnP; the
+Sampson distance is written here because OpenCV has it only one point pair at a time.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from .geometry import invert_T
+from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match
+
+
+@dataclass(frozen=True)
+class SourcePoseConfig:
+    """Pixels are at the feature scale (`features.feature_width_px`, 640 by default)."""
+
+    features: VisualConfig = VisualConfig()
+    ratio: float = 0.8                   # Lowe ratio test on Hamming distances
+    min_matches: int = 30                # fewer: the pose is kept unchecked
+    fit_px: float = 1.0                  # RANSAC threshold of the fitted essential matrix
+    max_epipolar_px: float = 1.0         # the given pose passes below this median Sampson distance...
+    epipolar_ratio: float = 2.0          # ...or below this many times the fitted geometry's
+    pnp_reproj_px: float = VisualConfig.pnp_reproj_px     # as the visual aligner's (3 px)
+    pnp_iterations: int = 500
+    min_pnp_inliers: int = 30
+    min_depth_m: float = 0.1
+    max_rotation_change_deg: float = 4.0
+    max_translation_change: tuple = (0.05, 0.5)   # metres, and times the baseline: the larger
+    method: str = "pnp"                  # or "epipolar" (see the module docstring)
+
+
+@dataclass
+class SourceCheck:
+    """What happened to one source's pose: `status` is "agrees", "refined", or why it was kept
+    unchecked or unrefined ("few matches", "no depth", "pnp failed")."""
+    status: str
+    matches: int = 0
+    given_px: float = float("nan")       # median Sampson distance under the given pose
+    fitted_px: float = float("nan")      # ... under the fitted essential matrix
+    refined_px: float = float("nan")     # ... under the PnP pose
+    pnp_inliers: int = 0
+    rotation_change_deg: float = 0.0
+    translation_change_m: float = 0.0
+
+
+def sampson_px(x_cur_n2: np.ndarray, x_src_n2: np.ndarray, E_33: np.ndarray, f_px: float) -> np.ndarray:
+    """Sampson distances (pixels at focal length `f_px`) of matched normalised image points
+    (x = K^-1 u) under an essential matrix with x_src^T E x_cur = 0."""
+    a = np.hstack([x_cur_n2, np.ones((len(x_cur_n2), 1))])
+    b = np.hstack([x_src_n2, np.ones((len(x_src_n2), 1))])
+    Ea, Etb = a @ E_33.T, b @ E_33
+    num = np.sum(b * Ea, axis=1) ** 2
+    den = Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Etb[:, 0] ** 2 + Etb[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300)) * f_px
+
+
+def essential_of(src_T_cur: np.ndarray) -> np.ndarray:
+    """E = [t]x R of a relative pose (x_src^T E x_cur = 0)."""
+    t = src_T_cur[:3, 3]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    return tx @ src_T_cur[:3, :3]
+
+
+def _normalised(K_33: np.ndarray, uv_n2: np.ndarray) -> np.ndarray:
+    return (uv_n2 - K_33[:2, 2]) / np.array([K_33[0, 0], K_33[1, 1]])
+
+
+def _exp_so3(w_3: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(w_3, np.float64).reshape(3, 1))[0]
+
+
+def epipolar_refine(x_cur_n2: np.ndarray, x_src_n2: np.ndarray, src_T_cur: np.ndarray, f_px: float,
+                    iterations: int = 15) -> np.ndarray:
+    """src_T_cur moved to minimise the matches' Sampson distances (Levenberg-Marquardt, numerical
+    Jacobian): its rotation and the direction of its translation, whose length stays as given
+    (epipolar geometry has no scale). Written here: OpenCV refines an essential matrix only
+    inside its RANSAC, not from a given pose."""
+    R0, t0 = src_T_cur[:3, :3], src_T_cur[:3, 3]
+    n = np.linalg.norm(t0)
+    with_direction = n > 1e-9
+    # two directions orthogonal to t for its update
+    basis = np.linalg.svd(t0[None] / max(n, 1e-12))[2][1:] if with_direction else np.zeros((0, 3))
+
+    def pose(p):
+        R = _exp_so3(p[:3]) @ R0
+        t = t0
+        if with_direction:
+            d = t0 / n + basis.T @ p[3:5]
+            t = d / np.linalg.norm(d) * n
+        return R, t
+
+    def res(p):
+        R, t = pose(p)
+        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+        r = sampson_px(x_cur_n2, x_src_n2, tx @ R, f_px)
+        return np.minimum(r, 3.0)        # a robust cap: the few inliers far off pull no harder than 3 px
+
+    p = np.zeros(5 if with_direction else 3)
+    lam, r = 1e-3, res(p)
+    for _ in range(iterations):
+        J = np.stack([(res(p + e) - r) / 1e-6 for e in np.eye(len(p)) * 1e-6], axis=1)
+        A, g = J.T @ J, J.T @ r
+        step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+        r_new = res(p + step)
+        if r_new @ r_new < r @ r:
+            p, r, lam = p + step, r_new, lam * 0.3
+        else:
+            lam *= 10
+    R, t = pose(p)
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, t
+    return out
+
+
+def _rotation_deg(R_33: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R_33) - 1) / 2, -1.0, 1.0))))
+
+
+class SourcePoseRefiner:
+    """`features` once per keyframe (before its depth); `refine` per source, with the
+    source keyframe's predicted depth when there is one."""
+
+    def __init__(self, config: SourcePoseConfig = SourcePoseConfig()):
+        self.config = config
+        self._orb = cv2.ORB_create(nfeatures=config.features.n_features)
+
+    def features(self, rgb_hw3: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray) -> FrameFeatures:
+        return extract_features(rgb_hw3, K_33, world_T_cam, self.config.features, self._orb)
+
+    def refine(self, cur: FrameFeatures, src: FrameFeatures, src_depth_hw: Optional[np.ndarray] = None,
+               src_depth_K_33: Optional[np.ndarray] = None) -> tuple[np.ndarray, SourceCheck]:
+        """(world_T_src to give the depth model for this keyframe, what was done). The poses
+        are the features' own (`world_T_cam`, metres, OpenCV axes); the depth is the source's
+        prediction (metres, 0 or NaN = none) with its K."""
+        cfg = self.config
+        given = invert_T(src.world_T_cam) @ cur.world_T_cam          # src_T_cur
+        m = match(cur.desc_n32, src.desc_n32, cfg.ratio)
+        if len(m) < cfg.min_matches:
+            return src.world_T_cam, SourceCheck("few matches", len(m))
+        uv_cur, uv_src = cur.pts_n2[m[:, 0]].astype(np.float64), src.pts_n2[m[:, 1]].astype(np.float64)
+        x_cur, x_src = _normalised(cur.K_33, uv_cur), _normalised(src.K_33, uv_src)
+        f_px = float(cur.K_33[0, 0])
+        try:
+            E, inl = cv2.findEssentialMat(x_cur, x_src, np.eye(3), cv2.USAC_FAST, 0.999, cfg.fit_px / f_px)
+        except cv2.error:                  # degenerate point sets
+            E, inl = None, None
+        if E is None or E.shape[0] < 3 or inl is None or int(inl.sum()) < cfg.min_matches:
+            return src.world_T_cam, SourceCheck("few matches", len(m))
+        inl = inl.ravel().astype(bool)
+        sampson = lambda E_33: float(np.median(sampson_px(x_cur[inl], x_src[inl], E_33, f_px)))
+        given_px, fitted_px = sampson(essential_of(given)), sampson(E[:3])
+        check = SourceCheck("agrees", len(m), given_px, fitted_px)
+        agrees = lambda px: px <= cfg.max_epipolar_px or px <= cfg.epipolar_ratio * fitted_px
+        if agrees(given_px):
+            return src.world_T_cam, check
+        if cfg.method == "pnp":
+            refined = self._pnp(check, uv_cur, cur.K_33, x_src, src_depth_hw, src_depth_K_33)
+            if refined is None:
+                return src.world_T_cam, check
+        else:
+            refined = epipolar_refine(x_cur[inl], x_src[inl], given, f_px)
+        check.refined_px = sampson(essential_of(refined))
+        check.rotation_change_deg = _rotation_deg(refined[:3, :3] @ given[:3, :3].T)
+        check.translation_change_m = float(np.linalg.norm(refined[:3, 3] - given[:3, 3]))
+        max_move_m = max(cfg.max_translation_change[0], cfg.max_translation_change[1] * np.linalg.norm(given[:3, 3]))
+        if (not agrees(check.refined_px) or check.refined_px * cfg.epipolar_ratio > given_px
+                or check.rotation_change_deg > cfg.max_rotation_change_deg or check.translation_change_m > max_move_m):
+            check.status = "refine rejected"     # e.g. the depth misled PnP
+            return src.world_T_cam, check
+        check.status = "refined"
+        # the source moved so that src_T_cur is the refined one; the keyframe stays where it was
+        return cur.world_T_cam @ invert_T(refined), check
+
+    def _pnp(self, check: SourceCheck, uv_cur, K_cur_33, x_src, src_depth_hw, src_depth_K_33) -> Optional[np.ndarray]:
+        """src_T_cur by PnP of the keyframe's pixels against the source's rays times its
+        predicted depth; None (with `check.status` saying why) when that cannot be had."""
+        cfg = self.config
+        if src_depth_hw is None or src_depth_K_33 is None:
+            check.status = "no depth"
+            return None
+        # the source's matched features in 3D (its camera frame) from its predicted depth
+        h, w = src_depth_hw.shape
+        uv_d = x_src @ np.asarray(src_depth_K_33)[:2, :2].T + np.asarray(src_depth_K_33)[:2, 2]
+        col, row = np.floor(uv_d[:, 0] + 0.5).astype(int), np.floor(uv_d[:, 1] + 0.5).astype(int)
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        z = np.zeros(len(x_src))
+        z[inside] = np.nan_to_num(src_depth_hw[row[inside], col[inside]])
+        ok = z > cfg.min_depth_m
+        if ok.sum() < cfg.min_pnp_inliers:
+            check.status = "no depth"
+            return None
+        X_src = np.hstack([x_src[ok], np.ones((int(ok.sum()), 1))]) * z[ok, None]
+        found, rvec, tvec, pnp_inl = cv2.solvePnPRansac(
+            X_src, uv_cur[ok], K_cur_33, None, reprojectionError=cfg.pnp_reproj_px,
+            iterationsCount=cfg.pnp_iterations, flags=cv2.SOLVEPNP_EPNP)
+        if not found or pnp_inl is None or len(pnp_inl) < cfg.min_pnp_inliers:
+            check.status = "pnp failed"
+            return None
+        idx = pnp_inl[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(X_src[idx], uv_cur[ok][idx], K_cur_33, None, rvec, tvec)
+        check.pnp_inliers = int(len(idx))
+        cur_T_src = np.eye(4)
+        cur_T_src[:3, :3] = cv2.Rodrigues(rvec)[0]
+        cur_T_src[:3, 3] = tvec.ravel()
+        return invert_T(cur_T_src)

@@ -1,0 +1,147 @@
+"""edge_app.source_poses: each source's pose checked against the images (epipolar, no depth) and
+refined by PnP against the source's depth where they disagree; in the pipeline, only the
+relative poses the depth model sees change."""
+import cv2
+import numpy as np
+import pytest
+
+from edge_app.depth_model import DepthModel
+from edge_app.frame import scale_K
+from edge_app.metrics import depth_metrics, sample_at_size
+from edge_app.pipeline import DepthPipeline
+from edge_app.source_poses import SourcePoseConfig, SourcePoseRefiner
+from tests.conftest import render_room
+
+OUT_WH = (128, 96)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """40 frames of a room outside the training and validation seeds; exact poses."""
+    return render_room(tmp_path_factory, 31337)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return DepthModel(precision="int8")
+
+
+def _rotated(world_T_cam: np.ndarray, deg: float, axis=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """The camera turned by `deg` about an axis of its own frame (a pose error of VIO's kind)."""
+    R = cv2.Rodrigues(np.radians(deg) * np.asarray(axis, np.float64))[0]
+    T = np.array(world_T_cam, np.float64)
+    T[:3, :3] = T[:3, :3] @ R
+    return T
+
+
+def _depth_at_output(f):
+    """Ground-truth depth at the model's output size, with K for it."""
+    h, w = f.rgb_hw3.shape[:2]
+    return sample_at_size(f.depth_hw, OUT_WH), scale_K(f.K_33, (w, h), OUT_WH)
+
+
+def _rel_error(a_T_b: np.ndarray, want_T: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.inv(want_T) @ a_T_b
+    return float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))), float(np.linalg.norm(d[:3, 3]))
+
+
+def test_exact_poses_are_kept_and_a_turned_source_is_refined_back(room):
+    r = SourcePoseRefiner()
+    cur_f, src_f = room.read(20), room.read(14)
+    cur = r.features(cur_f.rgb_hw3, cur_f.K_33, cur_f.world_T_cam)
+    src = r.features(src_f.rgb_hw3, src_f.K_33, src_f.world_T_cam)
+    depth, K = _depth_at_output(src_f)
+    pose, check = r.refine(cur, src, depth, K)
+    assert check.status == "agrees" and check.matches >= 30, check
+    assert check.given_px < 1.0 and pose is src.world_T_cam           # untouched
+    # the source's pose turned by 1.5 degrees: the images disagree with it, and PnP on the
+    # source's depth (at the model's output size, as the pipeline has it) brings it back to
+    # within half of that (0.35 degrees here: 256x192 images, 128x96 depth)
+    true_src_T_cur = np.linalg.inv(src_f.world_T_cam) @ cur_f.world_T_cam
+    wrong = r.features(src_f.rgb_hw3, src_f.K_33, _rotated(src_f.world_T_cam, 1.5))
+    pose, check = r.refine(cur, wrong, depth, K)
+    assert check.status == "refined", check
+    assert check.given_px > 2 * check.fitted_px and check.pnp_inliers >= 30
+    assert check.refined_px < check.given_px
+    rot_err, trans_err = _rel_error(np.linalg.inv(pose) @ cur_f.world_T_cam, true_src_T_cur)
+    assert rot_err < 0.75 and trans_err < 0.05, (rot_err, trans_err)
+    # without the source's depth it is flagged but kept
+    pose, check = r.refine(cur, wrong, None, None)
+    assert check.status == "no depth" and pose is wrong.world_T_cam
+    # an image without texture has nothing to check against
+    blank = r.features(np.full_like(src_f.rgb_hw3, 128), src_f.K_33, src_f.world_T_cam)
+    pose, check = r.refine(cur, blank, depth, K)
+    assert check.status == "few matches" and pose is blank.world_T_cam
+
+
+def _jumped(frames, from_index: int, deg: float):
+    """A VIO jump: from `from_index` on the trajectory turned by `deg` about that frame's camera
+    centre, so the poses after it agree with one another but not with those before."""
+    c = frames[from_index].world_T_cam[:3, 3]
+    axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+    jump = np.eye(4)
+    jump[:3, :3] = cv2.Rodrigues(np.radians(deg) * axis)[0]
+    jump[:3, 3] = c - jump[:3, :3] @ c
+    for f in frames[from_index:]:
+        f.world_T_cam = jump @ f.world_T_cam
+    return frames
+
+
+@pytest.mark.parametrize("method", ["pnp", "epipolar"])
+def test_pipeline_keeps_exact_poses_and_the_keyframes_own(room, model, method):
+    frames = [room.read(i) for i in range(len(room))]
+
+    def run(fs, refine: bool):
+        pipe = DepthPipeline(model, "no-hint",
+                             pose_refiner=SourcePoseRefiner(SourcePoseConfig(method=method)) if refine else None)
+        return {k.frame_id: k for k in (pipe.process(f) for f in fs) if k is not None}, pipe.stats
+
+    plain, _ = run(frames, False)
+    checked, st = run(frames, True)
+    # exact poses: no source is changed (the check fails for 2-3 of the 36 here, on repeated
+    # textures, but the refined poses are no better and are rejected), so the depth is the same
+    assert "refined" not in st.source_poses and st.source_poses["agrees"] > 20, st.source_poses
+    assert checked.keys() == plain.keys()
+    assert all(np.array_equal(checked[i].depth_hw, plain[i].depth_hw) for i in plain)
+    assert "source_poses" in st.summary()["stages_ms"] and st.summary()["source_poses"] == st.source_poses
+    bad = _jumped([room.read(i) for i in range(len(room))], 15, 3.0)
+    mended, st = run(bad, True)
+    assert st.source_poses.get("refined", 0) >= 2, st.source_poses
+    for i, k in mended.items():
+        assert np.array_equal(k.world_T_cam, bad[i].world_T_cam)     # the keyframe's own pose stays
+
+
+def test_epipolar_refinement_mends_the_keyframe_after_a_pose_jump(room, model):
+    """The first keyframe after a 3 degree jump sees all its sources through a wrong relative
+    pose (Abs Rel .095 with exact poses, .31 through the jump); "epipolar" brings it back."""
+    frames = [room.read(i) for i in range(len(room))]
+    bad = _jumped([room.read(i) for i in range(len(room))], 15, 3.0)
+
+    def first_after_jump(fs, refiner):
+        pipe = DepthPipeline(model, "no-hint", pose_refiner=refiner)
+        k = next(k for k in (pipe.process(f) for f in fs) if k is not None and k.frame_id >= 15)
+        return k.frame_id, depth_metrics(frames[k.frame_id].depth_hw, k.depth_hw)["abs_rel"]
+
+    i, exact = first_after_jump(frames, None)
+    j, given = first_after_jump(bad, None)
+    k, mended = first_after_jump(bad, SourcePoseRefiner(SourcePoseConfig(method="epipolar")))
+    assert i == j == k
+    assert given > 2 * exact, (exact, given)
+    assert mended < 1.25 * exact, (exact, given, mended)
+
+
+def test_eval_model_refine_poses_reports_what_it_did(room, tmp_path, capsys):
+    """`eval model --refine-poses [pnp|epipolar]` names the method and counts each source's outcome;
+    `--record` (the default pipeline's figures) refuses it."""
+    import json
+    from edge_app.cli import main
+    out = tmp_path / "e.json"
+    assert main(["eval", "model", "-q", "--dataset", str(room.path), "--modes", "no-hint", "--frames", "20",
+                 "--refine-poses", "epipolar", "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert got["refine_poses"] == "epipolar"
+    counts = got["results"][0]["source_poses"]
+    assert counts["agrees"] >= 10 and sum(counts.values()) == 4 * got["results"][0]["keyframes"]
+    assert main(["eval", "model", "-q", "--dataset", str(room.path), "--modes", "no-hint", "--refine-poses",
+                 "--record", "x"]) != 0
+    assert "leave --hint-band and --refine-poses out" in capsys.readouterr().err
