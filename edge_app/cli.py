@@ -265,8 +265,8 @@ def cmd_eval_model(args) -> int:
                              + (f", hints withheld within {args.hint_band} px of depth edges" if args.hint_band else "")
                              + (f", source poses refined ({args.refine_poses})" if args.refine_poses else "")))
     if args.refine_poses:
-        print("source poses: " + "; ".join(f"{r['mode']}: " + ", ".join(f"{k} {v}" for k, v in r.get("source_poses", {}).items())
-                                            for r in results))
+        outcome = lambda r: ", ".join(f"{k} {v}" for k, v in r.get("source_poses", {}).items())
+        print("source poses: " + "; ".join(f"{r['mode']}: {outcome(r)}" for r in results))
     extra = {}
     if args.consistency:
         from .consistency import check_consistency

@@ -8,12 +8,12 @@ that reads its cost volume correctly is that far off there.
 
 - **Check** (needs no depth): ORB features of the keyframe and the source (the landmarks'
   features, `visual_reloc.extract_features`) are matched; an essential matrix fitted to the
-  matches (OpenCV's USAC: 1.3 ms per source, its classic RANSAC 7-30 ms) picks the inliers.
-  Their median Sampson distance under the *given* relative pose is compared with that under
-  the fitted matrix. (A fundamental matrix was tried first: on a rendered room with exact
-  poses its inliers held matches that only a wrong geometry explains, in 3 of 36 checks.) The given pose is kept unless it is above
-  `max_epipolar_px` and `epipolar_ratio` times the fitted one: where the poses are exact the
-  two are alike (0.1-0.3 px on rendered rooms), on 7-Scenes the given poses are 0.3-4 px off.
+  matches (OpenCV's USAC: 1-4 ms per source, its classic RANSAC 7-30 ms) picks the inliers.
+  The given pose passes if their median Sampson distance under it is at most
+  `max_epipolar_px` or `epipolar_ratio` times that under the fitted matrix. Exact poses give
+  0.1-0.6 px on rendered rooms; the 7-Scenes poses give 0.3-4 px. (A fundamental matrix was
+  tried first: on a rendered room with exact poses its inliers held matches that only a wrong
+  geometry explains, in 3 of 36 checks.)
 - **Refine** (only where the check fails), `method`:
   - "pnp" (the default): PnP RANSAC and Levenberg-Marquardt of the keyframe against the
     source's matched features, lifted to 3D with the source keyframe's own predicted depth (the
@@ -22,14 +22,11 @@ that reads its cost volume correctly is that far off there.
     exact poses from Abs Rel .098 to .24.
   - "epipolar": the given pose's rotation and translation direction moved to minimise the
     Sampson distances (`epipolar_refine`), its baseline length kept; needs no depth.
-  Either pose is used only if the images agree with it (the same test) at least twice as well as
-  with the given one, and if it moved the source by no more than a VIO error could
-  (`max_rotation_change_deg`, `max_translation_change`). What each did (README, "Source poses"):
-  on the 7-Scenes dev frames "pnp" mends most of the 4 keyframes whose poses disagree with their
-  images and leaves the others as they were, while "epipolar" makes the others worse (Kinect
-  colour images: lens distortion is not modelled, so even good poses miss the epipolar lines
-  by about a pixel); after a 2-3 degree jump of a rendered room's trajectory "epipolar" mends
-  the keyframes just after it and "pnp" does not.
+  Either pose is used only if the images agree with it (the same test) at least
+  `epipolar_ratio` times better than with the given one, and if it moved the source by no more
+  than a VIO error could (`max_rotation_change_deg`, `max_translation_change`). On 7-Scenes
+  "pnp" helps and "epipolar" does not; after a pose jump in a rendered room it is the other way
+  round (README, "Source poses checked against the images").
 
 Only the relative poses the depth model sees change; the keyframe's own pose (hints, fusion,
 landmarks) stays as given. OpenCV does the features, matching, essential matrix and PnP; the
@@ -45,6 +42,9 @@ import numpy as np
 
 from .geometry import invert_T
 from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match
+
+
+METHODS = ("pnp", "epipolar")
 
 
 @dataclass(frozen=True)
@@ -69,12 +69,12 @@ class SourcePoseConfig:
 @dataclass
 class SourceCheck:
     """What happened to one source's pose: `status` is "agrees", "refined", or why it was kept
-    unchecked or unrefined ("few matches", "no depth", "pnp failed")."""
+    as given: unchecked ("few matches") or unrefined ("no depth", "pnp failed", "refine rejected")."""
     status: str
     matches: int = 0
     given_px: float = float("nan")       # median Sampson distance under the given pose
     fitted_px: float = float("nan")      # ... under the fitted essential matrix
-    refined_px: float = float("nan")     # ... under the PnP pose
+    refined_px: float = float("nan")     # ... under the refined pose
     pnp_inliers: int = 0
     rotation_change_deg: float = 0.0
     translation_change_m: float = 0.0
@@ -158,6 +158,8 @@ class SourcePoseRefiner:
     source keyframe's predicted depth when there is one."""
 
     def __init__(self, config: SourcePoseConfig = SourcePoseConfig()):
+        if config.method not in METHODS:
+            raise ValueError(f"source pose method must be one of {METHODS}, got {config.method!r}")
         self.config = config
         self._orb = cv2.ORB_create(nfeatures=config.features.n_features)
 

@@ -117,7 +117,6 @@ def quantise(fp32_path: Path, int8_path: Path, feeds: list[dict], reduce_range: 
     pre = int8_path.with_suffix(".pre.onnx")
     quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
     m = onnx.load(str(pre))
-    consts = {i.name for i in m.graph.initializer} | {o for n in m.graph.node if n.op_type == "Constant" for o in n.output}
     weights = {i.name: len(i.dims) for i in m.graph.initializer}
     # quantise the 2D convolutions only: the per-(pixel, plane) MLPs (1x1x1 Conv3d, MatMul)
     # run on the whole cost volume, where quantising and dequantising the activations cost
