@@ -471,7 +471,7 @@ def cmd_bench_pipeline(args) -> int:
     from .datasets import open_sequence
     r = bench_pipeline(open_sequence(args.dataset), args.model, repeats=args.repeats, paper_dir=args.paper_model,
                        threads=args.threads, progress=not args.quiet, landmarks=not args.no_landmarks,
-                       realtime=args.realtime)
+                       realtime=args.realtime, refine_poses=args.refine_poses)
     return _report(format_bench_pipeline(r), r, args.json)
 
 
@@ -697,6 +697,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-landmarks", action="store_true", help="without the landmark stage (run's default has it)")
     p.add_argument("--realtime", action="store_true",
                    help="hand frames over at the sequence's own rate, as a live camera does (default: back to back)")
+    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=("pnp", "epipolar"), default=None,
+                   help="also edge int8 with the source poses checked and refined (see run --refine-poses)")
     p.add_argument("--json", default=None)
 
     p = add(sub, "devices", cmd_devices, "list attached OAK devices and the firmware_cfg configuration each would use")

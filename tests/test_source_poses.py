@@ -1,6 +1,8 @@
 """edge_app.source_poses: each source's pose checked against the images (epipolar, no depth) and
 refined by PnP against the source's depth where they disagree; in the pipeline, only the
 relative poses the depth model sees change."""
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -133,7 +135,6 @@ def test_epipolar_refinement_mends_the_keyframe_after_a_pose_jump(room, model):
 def test_eval_model_refine_poses_reports_what_it_did(room, tmp_path, capsys):
     """`eval model --refine-poses [pnp|epipolar]` names the method and counts each source's outcome;
     `--record` (the default pipeline's figures) refuses it."""
-    import json
     from edge_app.cli import main
     out = tmp_path / "e.json"
     assert main(["eval", "model", "-q", "--dataset", str(room.path), "--modes", "no-hint", "--frames", "20",
@@ -145,3 +146,15 @@ def test_eval_model_refine_poses_reports_what_it_did(room, tmp_path, capsys):
     assert main(["eval", "model", "-q", "--dataset", str(room.path), "--modes", "no-hint", "--refine-poses",
                  "--record", "x"]) != 0
     assert "leave --hint-band and --refine-poses out" in capsys.readouterr().err
+
+
+def test_bench_pipeline_times_the_source_pose_stage_against_edge_int8(room, tmp_path):
+    """`bench pipeline --refine-poses M` adds edge int8 with the check as a variant, with its ratio."""
+    from edge_app.cli import main
+    out = tmp_path / "b.json"
+    assert main(["bench", "pipeline", "-q", "--dataset", str(room.path), "--repeats", "1", "--no-landmarks",
+                 "--refine-poses", "epipolar", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    v = r["variants"]["edge-int8-poses-epipolar"]
+    assert v["stages_ms"]["source_poses"] > 0 and "source_poses" not in r["variants"]["edge-int8"]["stages_ms"]
+    assert r["poses_refined_over_given"] == round(v["per_keyframe_ms"] / r["variants"]["edge-int8"]["per_keyframe_ms"], 3)
