@@ -64,6 +64,20 @@ def render_room(tmp_path_factory, seed: int, frames: int = 40, textures_dir=None
     return OwnSequence(d)
 
 
+@pytest.fixture(scope="session")
+def room(tmp_path_factory):
+    """40 frames of a room the model never trained on (seed 31337, outside the training and
+    validation seeds), exact poses; a module's own `room` fixture takes its place there."""
+    return render_room(tmp_path_factory, 31337)
+
+
+@pytest.fixture(scope="session")
+def model():
+    """The shipped edge model, int8."""
+    from edge_app.depth_model import DepthModel
+    return DepthModel(precision="int8")
+
+
 @pytest.fixture
 def plane_sequence(tmp_path):
     """An own-format sequence of `plane_frames` (PNG colour, so pixels round-trip exactly)."""

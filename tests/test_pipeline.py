@@ -18,17 +18,6 @@ from edge_app.run import run_session
 from tests.conftest import render_room
 
 
-@pytest.fixture(scope="module")
-def room(tmp_path_factory):
-    """40 frames of a room the model never trained on (seed outside the training/validation sets)."""
-    return render_room(tmp_path_factory, 31337)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return DepthModel(precision="int8")
-
-
 def _frames(seq):
     return [seq.read(i) for i in range(len(seq))]
 

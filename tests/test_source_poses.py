@@ -7,25 +7,12 @@ import cv2
 import numpy as np
 import pytest
 
-from edge_app.depth_model import DepthModel
 from edge_app.frame import scale_K
 from edge_app.metrics import depth_metrics, sample_at_size
 from edge_app.pipeline import DepthPipeline
 from edge_app.source_poses import SourcePoseConfig, SourcePoseRefiner
-from tests.conftest import render_room
 
 OUT_WH = (128, 96)
-
-
-@pytest.fixture(scope="module")
-def room(tmp_path_factory):
-    """40 frames of a room outside the training and validation seeds; exact poses."""
-    return render_room(tmp_path_factory, 31337)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return DepthModel(precision="int8")
 
 
 def _rotated(world_T_cam: np.ndarray, deg: float, axis=(0.0, 1.0, 0.0)) -> np.ndarray:
