@@ -3,8 +3,8 @@
 source -> `KeyframeBuffer` -> [`SourcePoseRefiner`] -> `TsdfMap.render` (hint) -> `DepthModel` ->
 `TsdfMap.integrate`. This is the only module that knows all of them. With a `pose_refiner`
 (`edge_app.source_poses`), each source's pose relative to the keyframe is checked against the
-images and, where they disagree, refined against the source's own predicted depth before the
-model sees it; the keyframes' own poses stay as given. Modes (DESIGN.md §3):
+images and, where they disagree, refined (PnP against the source's own predicted depth, or
+epipolar) before the model sees it; the keyframes' own poses stay as given. Modes (DESIGN.md §3):
 - `incremental`: the hint is rendered from the TSDF built so far in this run;
 - `revisit`: the hint comes from a stored map; new predictions are fused into it with conflict
   decay, so where the scene changed they win. With an `aligner` (a `RevisitAligner` on the
