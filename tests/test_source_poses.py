@@ -1,6 +1,6 @@
 """edge_app.source_poses: each source's pose checked against the images (epipolar, no depth) and
-refined by PnP against the source's depth where they disagree; in the pipeline, only the
-relative poses the depth model sees change."""
+refined where they disagree (PnP against the source's depth, or epipolar); in the pipeline, only
+the relative poses the depth model sees change."""
 import json
 
 import cv2
@@ -61,6 +61,8 @@ def test_exact_poses_are_kept_and_a_turned_source_is_refined_back(room):
     blank = r.features(np.full_like(src_f.rgb_hw3, 128), src_f.K_33, src_f.world_T_cam)
     pose, check = r.refine(cur, blank, depth, K)
     assert check.status == "few matches" and pose is blank.world_T_cam
+    with pytest.raises(ValueError, match="method"):
+        SourcePoseRefiner(SourcePoseConfig(method="icp"))
 
 
 def _jumped(frames, from_index: int, deg: float):
