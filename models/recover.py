@@ -17,6 +17,15 @@ the export changed, and how it is undone:
 
 The recovered network reproduces the fp32 graph's output (checked by exporting it again). The
 optimiser state is not recoverable; the checkpoint restarts it with a learning-rate warm-up.
+
+A run that is not shipped can be kept the same way, smaller: `--compact RUN --to FILE` writes its
+weights in float16 with its step, sample count and validation history (4.7 MB for `edge`,
+against 28 MB for last.pt with the optimiser), and `--from-compact FILE --out RUN` makes a
+checkpoint of it again, with a fresh optimiser and a warm-up. Only runs still in the no-hint stage:
+a hint stage's hints are not in the file.
+
+    python -m models.recover --compact RUN --to FILE.pt
+    python -m models.recover --from-compact FILE.pt --out RUN [--warmup 300]
 """
 from __future__ import annotations
 
@@ -221,15 +230,83 @@ def graph_parity(net: DoubleTake, model_dir: Path) -> dict[str, float]:
     return res
 
 
+COMPACT_FORMAT = "edge-compact-weights"
+
+
+def compact(run: Path, to: Path) -> dict:
+    """A run's last.pt as float16 weights with its step, samples, time and validation history."""
+    from .train import CKPT, save_ckpt
+    ck = torch.load(Path(run) / CKPT, map_location="cpu", weights_only=False)
+    if ck["state"].get("hints") is not None:
+        raise SystemExit(f"{run}/{CKPT} is in its hint stage (step {ck['state']['step']}): its hints are not "
+                         "kept in a compact file; compact a no-hint-stage checkpoint")
+    if Path(to).exists():
+        raise SystemExit(f"{to} exists: refusing to overwrite it")
+    val = Path(run) / "val.jsonl"
+    out = {"format": COMPACT_FORMAT, "version": 1, "config": ck["config"],
+           "net": {k: v.half() if v.is_floating_point() else v for k, v in ck["net"].items()},
+           "state": {k: ck["state"][k] for k in ("step", "samples_seen", "train_seconds") if k in ck["state"]},
+           "args": ck.get("args", {}),
+           "validation": [json.loads(x) for x in val.read_text().splitlines() if x.strip()] if val.is_file() else []}
+    Path(to).parent.mkdir(parents=True, exist_ok=True)
+    save_ckpt(Path(to), out)
+    return out
+
+
+def from_compact(path: Path, run: Path, warmup: int) -> dict:
+    """RUN/last.pt from a compact file: float32 weights, a fresh AdamW and a `warmup`-step warm-up."""
+    from .train import CKPT, save_ckpt
+    c = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(c, dict) or c.get("format") != COMPACT_FORMAT:
+        raise SystemExit(f"{path}: not a compact weights file ({COMPACT_FORMAT})")
+    ck_path = Path(run) / CKPT
+    if ck_path.exists():
+        raise SystemExit(f"{ck_path} exists: refusing to overwrite a run's checkpoint")
+    net = DoubleTake(CONFIGS[c["config"]])
+    net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in c["net"].items()})
+    lr = float(c["args"].get("lr", 2e-4))
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    step = int(c["state"]["step"])
+    state = {"step": step, "epoch": 0, "pos": 0, "hints": None, "samples_seen": int(c["state"].get("samples_seen", 0)),
+             "train_seconds": float(c["state"].get("train_seconds", 0.0)), "warm_from": step, "warmup": warmup,
+             "recovered_from": str(path)}
+    Path(run).mkdir(parents=True, exist_ok=True)
+    ck = {"config": c["config"], "net": net.state_dict(), "opt": opt.state_dict(), "state": state,
+          "args": {**c["args"], "recovered_from": str(path)}}
+    save_ckpt(ck_path, ck)
+    with open(Path(run) / "val.jsonl", "a") as f:
+        for rec in c["validation"]:
+            f.write(json.dumps(rec) + "\n")
+    return ck
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", type=Path, default=Path("models/edge"), help="shipped model folder")
-    ap.add_argument("--data", required=True, type=Path, help="root written by `python -m models.scenes`")
-    ap.add_argument("--out", required=True, type=Path, help="run folder to write last.pt into")
+    ap.add_argument("--data", type=Path, help="root written by `python -m models.scenes` (from a model folder)")
+    ap.add_argument("--out", type=Path, help="run folder to write last.pt into")
     ap.add_argument("--batches", type=int, default=24, help="training batches for norms and heads")
     ap.add_argument("--head-steps", type=int, default=150)
     ap.add_argument("--warmup", type=int, default=300, help="learning-rate warm-up after the restart")
+    ap.add_argument("--compact", type=Path, metavar="RUN", help="write RUN's weights as a compact file (--to)")
+    ap.add_argument("--to", type=Path, help="the compact file to write")
+    ap.add_argument("--from-compact", type=Path, metavar="FILE", help="make --out's checkpoint from a compact file")
     a = ap.parse_args(argv)
+    if a.compact is not None:
+        if a.to is None:
+            raise SystemExit("--compact RUN needs --to FILE")
+        c = compact(a.compact, a.to)
+        print(f"wrote {a.to} ({a.to.stat().st_size / 1e6:.1f} MB): step {c['state']['step']}, "
+              f"{len(c['validation'])} validation records")
+        return 0
+    if a.out is None:
+        raise SystemExit("give --out RUN (and --data DIR, or --from-compact FILE)")
+    if a.from_compact is not None:
+        ck = from_compact(a.from_compact, a.out, a.warmup)
+        print(f"wrote {a.out}/last.pt at step {ck['state']['step']} (fresh optimiser, {a.warmup}-step warm-up)")
+        return 0
+    if a.data is None:
+        raise SystemExit("--data DIR is needed to rebuild a checkpoint from a model folder")
     from .data import TrainSet
     from .train import CKPT, _batch_to, load_split, save_ckpt
 

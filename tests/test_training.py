@@ -478,3 +478,38 @@ def test_loader_workers_assemble_the_same_batches_and_train_the_same_weights(syn
                      "--hint-from", "100", "--val-every", "100", "--threads", "2", "--loader-workers", str(w)]) == 0
         nets.append(torch.load(out / "last.pt", weights_only=False)["net"])
     assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
+
+
+def test_a_compact_file_keeps_a_run_that_resumes_from_it(synth_root, tmp_path):
+    """`--compact RUN --to F` keeps the weights in float16 with the run's step and validation
+    history; `--from-compact F --out RUN2` makes a checkpoint that `models.train` resumes at that
+    step with a fresh optimiser; hint-stage runs, overwrites and other files are refused."""
+    from models.recover import main as recover
+    from models.train import main as train
+    run = tmp_path / "run"
+    base = ["--data", str(synth_root), "--batch", "2", "--val-samples", "2", "--log-every", "1", "--threads", "2"]
+    assert train(base + ["--out", str(run), "--steps", "2", "--val-every", "2"]) == 0
+    f = tmp_path / "keep" / "run.pt"
+    assert recover(["--compact", str(run), "--to", str(f)]) == 0
+    c = torch.load(f, weights_only=False)
+    ck = torch.load(run / "last.pt", weights_only=False)
+    assert c["state"]["step"] == 2 and len(c["validation"]) == 1
+    assert all(torch.equal(c["net"][k], v.half() if v.is_floating_point() else v) for k, v in ck["net"].items())
+    assert f.stat().st_size < 0.6 * (run / "last.pt").stat().st_size
+    run2 = tmp_path / "run2"
+    assert recover(["--from-compact", str(f), "--out", str(run2), "--warmup", "5"]) == 0
+    assert train(base + ["--out", str(run2), "--steps", "3", "--val-every", "100"]) == 0
+    ck2 = torch.load(run2 / "last.pt", weights_only=False)
+    assert ck2["state"]["step"] == 3 and ck2["state"]["warm_from"] == 2
+    assert "resumed" in (run2 / "train.log").read_text()
+    assert [json.loads(x)["step"] for x in (run2 / "val.jsonl").read_text().splitlines()] == [2]
+    with pytest.raises(SystemExit, match="exists"):
+        recover(["--compact", str(run), "--to", str(f)])
+    with pytest.raises(SystemExit, match="exists"):
+        recover(["--from-compact", str(f), "--out", str(run2)])
+    with pytest.raises(SystemExit, match="not a compact"):
+        recover(["--from-compact", str(run / "last.pt"), "--out", str(tmp_path / "run3")])
+    hinted = tmp_path / "hinted"
+    assert train(base + ["--out", str(hinted), "--steps", "2", "--hint-from", "1", "--val-every", "100"]) == 0
+    with pytest.raises(SystemExit, match="hint stage"):
+        recover(["--compact", str(hinted), "--to", str(tmp_path / "h.pt")])
