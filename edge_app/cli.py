@@ -10,6 +10,7 @@ from pathlib import Path
 
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
+REFINE_POSES_METHODS = ("pnp", "epipolar")      # edge_app.source_poses.METHODS (not imported: cv2)
 REFINE_POSES_HELP = ("check each source's pose relative to the keyframe against the images (ORB, epipolar) and, "
                      "where they disagree, refine it: pnp (the default) against the source's own predicted depth, "
                      "or epipolar (rotation and direction from the matches); the keyframes' own poses stay as "
@@ -557,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--hint-band", type=int, default=0,
                    help="withhold hints within N px of depth edges, as `run --hint-band` (0: the paper's renderer)")
-    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=("pnp", "epipolar"), default=None,
+    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help=REFINE_POSES_HELP)
     p.add_argument("--consistency", action="store_true",
                    help="also score each mode separately over the keyframes whose images agree with the "
@@ -620,7 +621,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", default="", help="simulated-camera faults, e.g. drop=0.05,nan_pose=0.02")
     p.add_argument("--seed", type=int, default=0, help="fault seed")
     p.add_argument("--hint-band", type=int, default=0, help="withhold hints within N px of depth edges")
-    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=("pnp", "epipolar"), default=None,
+    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help=REFINE_POSES_HELP)
     p.add_argument("--same-world", action="store_true",
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
@@ -697,7 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-landmarks", action="store_true", help="without the landmark stage (run's default has it)")
     p.add_argument("--realtime", action="store_true",
                    help="hand frames over at the sequence's own rate, as a live camera does (default: back to back)")
-    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=("pnp", "epipolar"), default=None,
+    p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help="also edge int8 with the source poses checked and refined (see run --refine-poses)")
     p.add_argument("--json", default=None)
 

@@ -14,6 +14,17 @@ def invert_T(a_T_b: np.ndarray) -> np.ndarray:
     return b_T_a
 
 
+def rotation_angle_deg(R_33: np.ndarray) -> float:
+    """Angle (degrees) of a rotation matrix."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R_33) - 1) / 2, -1.0, 1.0))))
+
+
+def skew(t_3: np.ndarray) -> np.ndarray:
+    """[t]x: skew(t) @ v = t x v."""
+    t = np.asarray(t_3, np.float64)
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
 def quat_xyzw_to_R(q_xyzw: np.ndarray) -> np.ndarray:
     """Rotation matrix from a unit quaternion (x, y, z, w), normalised first."""
     x, y, z, w = np.asarray(q_xyzw, dtype=np.float64) / np.linalg.norm(q_xyzw)

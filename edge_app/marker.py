@@ -20,7 +20,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .geometry import invert_T
+from .geometry import invert_T, rotation_angle_deg
 
 MARKER_META_KEY = "markers"   # map header "extra" key: {str(id): record}
 
@@ -39,10 +39,6 @@ class MarkerConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def _rot_deg(R_33: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R_33) - 1) / 2, -1.0, 1.0))))
 
 
 def _mean_rotation(Rs: list) -> np.ndarray:
@@ -137,7 +133,7 @@ class MarkerAnchor:
         R = _mean_rotation([T[:3, :3] for T in obs])
         for _ in range(2):   # re-centre on the observations that agree with the consensus
             dist = [np.linalg.norm(T[:3, 3] - t) for T in obs]
-            ang = [_rot_deg(R.T @ T[:3, :3]) for T in obs]
+            ang = [rotation_angle_deg(R.T @ T[:3, :3]) for T in obs]
             good = [T for T, d, a in zip(obs, dist, ang) if d <= cfg.max_spread_m and a <= cfg.max_spread_deg]
             if len(good) < cfg.min_observations:
                 return None
@@ -147,7 +143,7 @@ class MarkerAnchor:
         W[:3, :3], W[:3, 3] = R, t
         return {"world_T_marker": W, "observations": len(good), "seen": len(obs),
                 "spread_m": float(max(np.linalg.norm(T[:3, 3] - t) for T in good)),
-                "spread_deg": float(max(_rot_deg(R.T @ T[:3, :3]) for T in good))}
+                "spread_deg": float(max(rotation_angle_deg(R.T @ T[:3, :3]) for T in good))}
 
     def records(self, map_T_session: Optional[np.ndarray] = None) -> dict:
         """{str(id): record} of every marker with a consensus pose, in the map frame

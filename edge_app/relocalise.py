@@ -47,7 +47,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from .geometry import backproject_depth, invert_T
+from .geometry import backproject_depth, invert_T, rotation_angle_deg
 from .map_file import utc_now
 from .tsdf_map import TsdfConfig, TsdfMap
 from .workers import worker
@@ -262,10 +262,6 @@ def _deterministic_ransac(src, dst, src_f, dst_f, dist_m: float, cfg: RelocConfi
         o3d.utility.set_max_threads(prev)
 
 
-def _rotation_deg(R_33: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R_33) - 1) / 2, -1.0, 1.0))))
-
-
 def _unit(v) -> np.ndarray:
     v = np.asarray(v, float)
     return v / np.linalg.norm(v)
@@ -282,7 +278,7 @@ def alignment_error(map_T_session_est: np.ndarray, map_T_session_true: np.ndarra
     c_s = np.zeros(3) if pts_session_n3 is None or len(pts_session_n3) == 0 else np.asarray(pts_session_n3).mean(0)
     T = np.asarray(map_T_session_true, float)
     c_m = T[:3, :3] @ c_s + T[:3, 3]
-    return float(np.linalg.norm(E[:3, :3] @ c_m + E[:3, 3] - c_m)), _rotation_deg(E[:3, :3])
+    return float(np.linalg.norm(E[:3, :3] @ c_m + E[:3, 3] - c_m)), rotation_angle_deg(E[:3, :3])
 
 
 # ---------------------------------------------------------------- relocaliser

@@ -40,7 +40,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .geometry import invert_T
+from .geometry import invert_T, rotation_angle_deg, skew
 from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match
 
 
@@ -93,9 +93,7 @@ def sampson_px(x_cur_n2: np.ndarray, x_src_n2: np.ndarray, E_33: np.ndarray, f_p
 
 def essential_of(src_T_cur: np.ndarray) -> np.ndarray:
     """E = [t]x R of a relative pose (x_src^T E x_cur = 0)."""
-    t = src_T_cur[:3, 3]
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    return tx @ src_T_cur[:3, :3]
+    return skew(src_T_cur[:3, 3]) @ src_T_cur[:3, :3]
 
 
 def _normalised(K_33: np.ndarray, uv_n2: np.ndarray) -> np.ndarray:
@@ -128,8 +126,7 @@ def epipolar_refine(x_cur_n2: np.ndarray, x_src_n2: np.ndarray, src_T_cur: np.nd
 
     def res(p):
         R, t = pose(p)
-        tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-        r = sampson_px(x_cur_n2, x_src_n2, tx @ R, f_px)
+        r = sampson_px(x_cur_n2, x_src_n2, skew(t) @ R, f_px)
         return np.minimum(r, 3.0)        # a robust cap: the few inliers far off pull no harder than 3 px
 
     p = np.zeros(5 if with_direction else 3)
@@ -147,10 +144,6 @@ def epipolar_refine(x_cur_n2: np.ndarray, x_src_n2: np.ndarray, src_T_cur: np.nd
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = R, t
     return out
-
-
-def _rotation_deg(R_33: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R_33) - 1) / 2, -1.0, 1.0))))
 
 
 class SourcePoseRefiner:
@@ -199,7 +192,7 @@ class SourcePoseRefiner:
         else:
             refined = epipolar_refine(x_cur[inl], x_src[inl], given, f_px)
         check.refined_px = sampson(essential_of(refined))
-        check.rotation_change_deg = _rotation_deg(refined[:3, :3] @ given[:3, :3].T)
+        check.rotation_change_deg = rotation_angle_deg(refined[:3, :3] @ given[:3, :3].T)
         check.translation_change_m = float(np.linalg.norm(refined[:3, 3] - given[:3, 3]))
         max_move_m = max(cfg.max_translation_change[0], cfg.max_translation_change[1] * np.linalg.norm(given[:3, 3]))
         if (not agrees(check.refined_px) or check.refined_px * cfg.epipolar_ratio > given_px

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from edge_app.frame import scale_K
+from edge_app.geometry import rotation_angle_deg
 from edge_app.metrics import depth_metrics, sample_at_size
 from edge_app.pipeline import DepthPipeline
 from edge_app.source_poses import SourcePoseConfig, SourcePoseRefiner
@@ -31,7 +32,7 @@ def _depth_at_output(f):
 
 def _rel_error(a_T_b: np.ndarray, want_T: np.ndarray) -> tuple[float, float]:
     d = np.linalg.inv(want_T) @ a_T_b
-    return float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))), float(np.linalg.norm(d[:3, 3]))
+    return rotation_angle_deg(d[:3, :3]), float(np.linalg.norm(d[:3, 3]))
 
 
 def test_exact_poses_are_kept_and_a_turned_source_is_refined_back(room):
