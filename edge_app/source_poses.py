@@ -15,11 +15,16 @@ that reads its cost volume correctly is that far off there.
   tried first: on a rendered room with exact poses its inliers held matches that only a wrong
   geometry explains, in 3 of 36 checks.)
 - **Refine** (only where the check fails), `method`:
-  - "pnp" (the default): PnP RANSAC and Levenberg-Marquardt of the keyframe against the
-    source's matched features, lifted to 3D with the source keyframe's own predicted depth (the
-    model's earlier output). Why only where the check fails: that depth carries the model's own
-    scale error, which PnP turns into the pose; refining every source took a rendered room with
-    exact poses from Abs Rel .098 to .24.
+  - "pnp" (the default): the keyframe's pose against the source's matched features, lifted to
+    3D with the source keyframe's own predicted depth (the model's earlier output), by
+    Levenberg-Marquardt from the given pose on the matches within shrinking reprojection bands
+    (`pnp_bands_px`). Why seeded, not RANSAC: the given pose is close (within the move limits
+    or it is rejected anyway), and a sampled pose from noisy predicted depth was not; OpenCV's
+    EPnP RANSAC took 13 ms per call (its 500 iterations when the depth fits badly), depended on
+    OpenCV's global random state, and left a 3 degree jump in a rendered room as it was; from
+    the given pose it takes 1-2 ms and mends it (README). Why only where the check fails: the
+    depth carries the model's own scale error, which PnP turns into the pose; refining every
+    source took a rendered room with exact poses from Abs Rel .098 to .24.
   - "epipolar": the given pose's rotation and translation direction moved to minimise the
     Sampson distances (`epipolar_refine`), its baseline length kept; needs no depth.
   Either pose is used only if the images agree with it (the same test) at least
@@ -57,8 +62,8 @@ class SourcePoseConfig:
     fit_px: float = 1.0                  # RANSAC threshold of the fitted essential matrix
     max_epipolar_px: float = 1.0         # the given pose passes below this median Sampson distance...
     epipolar_ratio: float = 2.0          # ...or below this many times the fitted geometry's
-    pnp_reproj_px: float = VisualConfig.pnp_reproj_px     # as the visual aligner's (3 px)
-    pnp_iterations: int = 500
+    pnp_bands_px: tuple = (30.0, 10.0, 4.0)   # LM on the matches within each in turn (a 3 degree turn is ~27 px at 640)...
+    pnp_reproj_px: float = VisualConfig.pnp_reproj_px     # ...then within this (3 px, as the visual aligner's)
     min_pnp_inliers: int = 30
     min_depth_m: float = 0.1
     max_rotation_change_deg: float = 4.0
@@ -186,7 +191,7 @@ class SourcePoseRefiner:
         if agrees(given_px):
             return src.world_T_cam, check
         if cfg.method == "pnp":
-            refined = self._pnp(check, uv_cur, cur.K_33, x_src, src_depth_hw, src_depth_K_33)
+            refined = self._pnp(check, given, uv_cur, cur.K_33, x_src, src_depth_hw, src_depth_K_33)
             if refined is None:
                 return src.world_T_cam, check
         else:
@@ -203,9 +208,10 @@ class SourcePoseRefiner:
         # the source moved so that src_T_cur is the refined one; the keyframe stays where it was
         return cur.world_T_cam @ invert_T(refined), check
 
-    def _pnp(self, check: SourceCheck, uv_cur, K_cur_33, x_src, src_depth_hw, src_depth_K_33) -> Optional[np.ndarray]:
-        """src_T_cur by PnP of the keyframe's pixels against the source's rays times its
-        predicted depth; None (with `check.status` saying why) when that cannot be had."""
+    def _pnp(self, check: SourceCheck, given_src_T_cur, uv_cur, K_cur_33, x_src, src_depth_hw,
+             src_depth_K_33) -> Optional[np.ndarray]:
+        """src_T_cur from the given one by PnP of the keyframe's pixels against the source's rays
+        times its predicted depth; None (with `check.status` saying why) when that cannot be had."""
         cfg = self.config
         if src_depth_hw is None or src_depth_K_33 is None:
             check.status = "no depth"
@@ -222,15 +228,24 @@ class SourcePoseRefiner:
             check.status = "no depth"
             return None
         X_src = np.hstack([x_src[ok], np.ones((int(ok.sum()), 1))]) * z[ok, None]
-        found, rvec, tvec, pnp_inl = cv2.solvePnPRansac(
-            X_src, uv_cur[ok], K_cur_33, None, reprojectionError=cfg.pnp_reproj_px,
-            iterationsCount=cfg.pnp_iterations, flags=cv2.SOLVEPNP_EPNP)
-        if not found or pnp_inl is None or len(pnp_inl) < cfg.min_pnp_inliers:
+        uv = uv_cur[ok]
+        cur_T_src = invert_T(given_src_T_cur)
+        rvec, tvec = cv2.Rodrigues(cur_T_src[:3, :3])[0], cur_T_src[:3, 3].reshape(3, 1).copy()
+
+        def within(px: float) -> np.ndarray:
+            proj = cv2.projectPoints(X_src, rvec, tvec, K_cur_33, None)[0].reshape(-1, 2)
+            return np.linalg.norm(proj - uv, axis=1) < px
+
+        for band_px in cfg.pnp_bands_px + (cfg.pnp_reproj_px,):
+            inl = within(band_px)
+            if inl.sum() < cfg.min_pnp_inliers:
+                check.status = "pnp failed"
+                return None
+            rvec, tvec = cv2.solvePnPRefineLM(X_src[inl], uv[inl], K_cur_33, None, rvec, tvec)
+        check.pnp_inliers = int(within(cfg.pnp_reproj_px).sum())
+        if check.pnp_inliers < cfg.min_pnp_inliers:
             check.status = "pnp failed"
             return None
-        idx = pnp_inl[:, 0]
-        rvec, tvec = cv2.solvePnPRefineLM(X_src[idx], uv_cur[ok][idx], K_cur_33, None, rvec, tvec)
-        check.pnp_inliers = int(len(idx))
         cur_T_src = np.eye(4)
         cur_T_src[:3, :3] = cv2.Rodrigues(rvec)[0]
         cur_T_src[:3, 3] = tvec.ravel()

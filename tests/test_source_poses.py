@@ -103,9 +103,11 @@ def test_pipeline_keeps_exact_poses_and_the_keyframes_own(room, model, method):
         assert np.array_equal(k.world_T_cam, bad[i].world_T_cam)     # the keyframe's own pose stays
 
 
-def test_epipolar_refinement_mends_the_keyframe_after_a_pose_jump(room, model):
+@pytest.mark.parametrize("method,within", [("epipolar", 1.25), ("pnp", 1.5)])
+def test_refinement_mends_the_keyframe_after_a_pose_jump(room, model, method, within):
     """The first keyframe after a 3 degree jump sees all its sources through a wrong relative
-    pose (Abs Rel .095 with exact poses, .31 through the jump); "epipolar" brings it back."""
+    pose (Abs Rel .095 with exact poses, .31 through the jump); "epipolar" brings it back to .082,
+    "pnp" (the sources' predicted depth, at 128x96 for 256x192 images) to .127."""
     frames = [room.read(i) for i in range(len(room))]
     bad = _jumped([room.read(i) for i in range(len(room))], 15, 3.0)
 
@@ -116,10 +118,10 @@ def test_epipolar_refinement_mends_the_keyframe_after_a_pose_jump(room, model):
 
     i, exact = first_after_jump(frames, None)
     j, given = first_after_jump(bad, None)
-    k, mended = first_after_jump(bad, SourcePoseRefiner(SourcePoseConfig(method="epipolar")))
+    k, mended = first_after_jump(bad, SourcePoseRefiner(SourcePoseConfig(method=method)))
     assert i == j == k
     assert given > 2 * exact, (exact, given)
-    assert mended < 1.25 * exact, (exact, given, mended)
+    assert mended < within * exact, (exact, given, mended)
 
 
 def test_eval_model_refine_poses_reports_what_it_did(room, tmp_path, capsys):
