@@ -37,6 +37,7 @@ from .depth_model import DepthModel, Prepared
 from .frame import Frame
 from .keyframes import KeyframeBuffer, source_penalty
 from .tsdf_map import TsdfMap
+from .visual_reloc import same_features
 from .workers import worker
 
 MODES = ("incremental", "revisit", "offline", "no-hint")
@@ -245,7 +246,7 @@ class DepthPipeline:
         if self.landmarks is not None:          # every keyframe, also one without sources yet
             if not self.landmarks_alongside:
                 self.wait_landmarks()           # the previous keyframe's first, so they are added in order
-                self._observe_features(frame, T, t)
+                self._observe_features(frame, T, t, self._shared_features(item))
             else:                               # after this keyframe's depth
                 background = True
         try:
@@ -261,7 +262,7 @@ class DepthPipeline:
             self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))
         finally:
             if background:                      # made while the next frames come in
-                self._submit_landmarks(frame, T)
+                self._submit_landmarks(frame, T, self._shared_features(item))
         st.predicted += 1
         for k, v in t.items():
             if k != "encoder":
@@ -309,7 +310,14 @@ class DepthPipeline:
         self.tsdf.integrate(kf.depth_hw, kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
         t["fusion"] = (time.perf_counter() - t0) * 1000
 
-    def _submit_landmarks(self, frame: Frame, T: np.ndarray) -> None:
+    def _shared_features(self, item: _Source):
+        """The keyframe's ORB features for its landmarks where the source-pose check made them
+        with the same settings (one extraction, 5-6 ms, instead of two)."""
+        if item.features is not None and same_features(self.pose_refiner.config.features, self.landmarks.config):
+            return item.features
+        return None
+
+    def _submit_landmarks(self, frame: Frame, T: np.ndarray, features=None) -> None:
         """The keyframe's landmarks, and before an alignment the visual aligner's attempt on
         them, in the landmark worker. Why there: ORB, matching and the aligner's PnP and ray
         casts release the GIL, so they run while the next frames come in instead of holding
@@ -319,35 +327,36 @@ class DepthPipeline:
         self._collect_landmarks(block=True, keep=1)
         # copies: the caller may reuse the frame's buffers once `process` returns
         self._landmark_jobs.append(worker("landmarks").submit(
-            self._make_landmarks, frame.rgb_hw3.copy(), np.array(frame.K_33), T.copy(), self._aligner_observes()))
+            self._make_landmarks, frame.rgb_hw3.copy(), np.array(frame.K_33), T.copy(), self._aligner_observes(),
+            features))
 
     def _aligner_observes(self) -> bool:
         """A keyframe's features go to the aligner: before an alignment, to one that reads them."""
         return self.map_T_session is None and self.aligner is not None and hasattr(self.aligner, "observe")
 
-    def _make_landmarks(self, rgb_hw3, K_33, T, observe: bool):
+    def _make_landmarks(self, rgb_hw3, K_33, T, observe: bool, features=None):
         """(landmarks ms, visual attempt ms or None), in the landmark worker."""
-        lm_ms, features = self._add_landmarks(rgb_hw3, K_33, T)
+        lm_ms, features = self._add_landmarks(rgb_hw3, K_33, T, features)
         if not observe or self.aligner.done:    # done: e.g. accepted in the job before this one
             return lm_ms, None
         t0 = time.perf_counter()
         self.aligner.observe(features)
         return lm_ms, (time.perf_counter() - t0) * 1000
 
-    def _observe_features(self, frame: Frame, T: np.ndarray, t: dict) -> None:
+    def _observe_features(self, frame: Frame, T: np.ndarray, t: dict, features=None) -> None:
         """In line: triangulate the keyframe's features into the session's landmarks; before
         an alignment, give them to the aligner (a visual aligner can accept here, so this very
         keyframe already gets the stored map's hint)."""
         t0 = time.perf_counter()
-        t["landmarks"], visual_ms = self._make_landmarks(frame.rgb_hw3, frame.K_33, T, self._aligner_observes())
+        t["landmarks"], visual_ms = self._make_landmarks(frame.rgb_hw3, frame.K_33, T, self._aligner_observes(), features)
         if visual_ms is not None:
             self._settle_if_accepted()
             t["visual"] = (time.perf_counter() - t0) * 1000 - t["landmarks"]     # the attempt and what it settles
 
-    def _add_landmarks(self, rgb_hw3: np.ndarray, K_33: np.ndarray, T: np.ndarray):
+    def _add_landmarks(self, rgb_hw3: np.ndarray, K_33: np.ndarray, T: np.ndarray, features=None):
         """(ms, features): the keyframe's features triangulated into the session's landmarks."""
         t0 = time.perf_counter()
-        features = self.landmarks.add_keyframe(rgb_hw3, K_33, T)
+        features = self.landmarks.add_keyframe(rgb_hw3, K_33, T, features)
         return (time.perf_counter() - t0) * 1000, features
 
     def _observe_marker(self, frame: Frame, T: np.ndarray) -> None:

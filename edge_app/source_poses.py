@@ -11,7 +11,10 @@ that reads its cost volume correctly is that far off there.
   matches (OpenCV's USAC: 1-4 ms per source, its classic RANSAC 7-30 ms) picks the inliers.
   The given pose passes if their median Sampson distance under it is at most
   `max_epipolar_px` or `epipolar_ratio` times that under the fitted matrix. Exact poses give
-  0.1-0.6 px on rendered rooms; the 7-Scenes poses give 0.3-4 px. (A fundamental matrix was
+  0.1-0.6 px on rendered rooms; the 7-Scenes poses give 0.3-4 px. A quick pass first, without
+  the fit: 40 % of all the matches (inliers or not) within 0.8 px of the given pose's epipolar
+  lines. Of the sources checked on 7-Scenes and ICL-NUIM it passed 10 of 12 and 109 of 117
+  that the full test passes, and none that it fails; it saves the fit (3-4 ms) where VIO is good. (A fundamental matrix was
   tried first: on a rendered room with exact poses its inliers held matches that only a wrong
   geometry explains, in 3 of 36 checks.)
 - **Refine** (only where the check fails), `method`:
@@ -59,6 +62,8 @@ class SourcePoseConfig:
     features: VisualConfig = VisualConfig()
     ratio: float = 0.8                   # Lowe ratio test on Hamming distances
     min_matches: int = 30                # fewer: the pose is kept unchecked
+    quick_fraction: float = 0.4          # the given pose passes at once if this fraction of the matches...
+    quick_px: float = 0.8                # ...lies within this Sampson distance of it (no fit needed)
     fit_px: float = 1.0                  # RANSAC threshold of the fitted essential matrix
     max_epipolar_px: float = 1.0         # the given pose passes below this median Sampson distance...
     epipolar_ratio: float = 2.0          # ...or below this many times the fitted geometry's
@@ -77,7 +82,8 @@ class SourceCheck:
     as given: unchecked ("few matches") or unrefined ("no depth", "pnp failed", "refine rejected")."""
     status: str
     matches: int = 0
-    given_px: float = float("nan")       # median Sampson distance under the given pose
+    given_px: float = float("nan")       # median Sampson distance of the fit's inliers under the given pose
+                                         # (after a quick pass: that `quick_fraction` quantile of all matches)
     fitted_px: float = float("nan")      # ... under the fitted essential matrix
     refined_px: float = float("nan")     # ... under the refined pose
     pnp_inliers: int = 0
@@ -177,6 +183,9 @@ class SourcePoseRefiner:
         uv_cur, uv_src = cur.pts_n2[m[:, 0]].astype(np.float64), src.pts_n2[m[:, 1]].astype(np.float64)
         x_cur, x_src = _normalised(cur.K_33, uv_cur), _normalised(src.K_33, uv_src)
         f_px = float(cur.K_33[0, 0])
+        quick_px = float(np.quantile(sampson_px(x_cur, x_src, essential_of(given), f_px), cfg.quick_fraction))
+        if quick_px <= cfg.quick_px:
+            return src.world_T_cam, SourceCheck("agrees", len(m), given_px=quick_px)
         try:
             E, inl = cv2.findEssentialMat(x_cur, x_src, np.eye(3), cv2.USAC_FAST, 0.999, cfg.fit_px / f_px)
         except cv2.error:                  # degenerate point sets

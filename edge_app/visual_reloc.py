@@ -136,6 +136,11 @@ def extract_features(rgb_hw3: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndar
                          np.asarray(world_T_cam, np.float64), (grey.shape[1], grey.shape[0]))
 
 
+def same_features(a: VisualConfig, b: VisualConfig) -> bool:
+    """Whether `extract_features` gives the same features under both configurations."""
+    return (a.n_features, a.feature_width_px) == (b.n_features, b.feature_width_px)
+
+
 def match(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
     """(M, 2) index pairs a -> b passing the ratio test (brute-force Hamming)."""
     if len(desc_a) == 0 or len(desc_b) < 2:
@@ -249,8 +254,11 @@ class LandmarkBuilder:
             return Landmarks()
         return Landmarks(np.concatenate(self._pts).astype(np.float32), np.concatenate(self._desc))
 
-    def add_keyframe(self, rgb_hw3: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray) -> FrameFeatures:
-        f = extract_features(rgb_hw3, K_33, world_T_cam, self.config, self._orb)
+    def add_keyframe(self, rgb_hw3: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray,
+                     features: Optional[FrameFeatures] = None) -> FrameFeatures:
+        """`features`: the keyframe's, extracted already with the same feature settings
+        (`same_features`; the source-pose check's), so they are not extracted again."""
+        f = features if features is not None else extract_features(rgb_hw3, K_33, world_T_cam, self.config, self._orb)
         uv, z = [], []
         for old in self.recent[-self.config.triangulate_with:]:
             p, d, ib = self._triangulate(old, f)
@@ -614,5 +622,5 @@ class FirstAccepted:
         return self._each(lambda a: a.observe(features) if hasattr(a, "observe") else None)
 
 
-__all__ = ["VisualConfig", "FrameFeatures", "Landmarks", "LandmarkBuilder", "LandmarkError", "VisualAligner",
+__all__ = ["VisualConfig", "FrameFeatures", "same_features", "Landmarks", "LandmarkBuilder", "LandmarkError", "VisualAligner",
            "FirstAccepted", "extract_features", "LANDMARKS_FILE", "alignment_error"]

@@ -44,6 +44,7 @@ def test_exact_poses_are_kept_and_a_turned_source_is_refined_back(room):
     pose, check = r.refine(cur, src, depth, K)
     assert check.status == "agrees" and check.matches >= 30, check
     assert check.given_px < 1.0 and pose is src.world_T_cam           # untouched
+    assert np.isnan(check.fitted_px)          # the quick pass: most matches on its epipolar lines, no fit
     # the source's pose turned by 1.5 degrees: the images disagree with it, and PnP on the
     # source's depth (at the model's output size, as the pipeline has it) brings it back to
     # within half of that (0.35 degrees here: 256x192 images, 128x96 depth)
@@ -150,3 +151,20 @@ def test_bench_pipeline_times_the_source_pose_stage_against_edge_int8(room, tmp_
     v = r["variants"]["edge-int8-poses-epipolar"]
     assert v["stages_ms"]["source_poses"] > 0 and "source_poses" not in r["variants"]["edge-int8"]["stages_ms"]
     assert r["poses_refined_over_given"] == round(v["per_keyframe_ms"] / r["variants"]["edge-int8"]["per_keyframe_ms"], 3)
+
+
+@pytest.mark.parametrize("n_features", [1500, 1000])
+def test_landmarks_take_the_checks_features_when_made_alike(room, model, monkeypatch, n_features):
+    """The keyframe's ORB features are extracted once for the source-pose check and the landmarks
+    when both use the same feature settings (the default), twice otherwise."""
+    import edge_app.visual_reloc as vr
+    calls = []
+    real = vr.extract_features
+    monkeypatch.setattr(vr, "extract_features", lambda *a, **k: calls.append(1) or real(*a, **k))
+    refiner = SourcePoseRefiner(SourcePoseConfig(features=vr.VisualConfig(n_features=n_features)))
+    pipe = DepthPipeline(model, "no-hint", landmarks=vr.LandmarkBuilder(), pose_refiner=refiner)
+    keyframes = [k for k in (pipe.process(room.read(i)) for i in range(20)) if k is not None]
+    pipe.finish()
+    assert keyframes and len(pipe.landmarks.landmarks.points_n3) > 100
+    shared = n_features == vr.VisualConfig().n_features
+    assert len(calls) == (0 if shared else pipe.stats.keyframes), (len(calls), pipe.stats.keyframes)
