@@ -16,6 +16,12 @@ from .datasets import OwnSequence
 LOCATION = "demo-room"
 
 
+def _frame_bar(it, total=None, desc=""):
+    """The sessions' progress bars (tqdm)."""
+    from tqdm import tqdm
+    return tqdm(it, total=total, desc=desc, unit="frame", dynamic_ncols=True)
+
+
 def _scene(out: Path, seed: int, frames: int, variant: int, quiet: bool) -> tuple[OwnSequence, str]:
     from sim.scene import generate_scene
     d = out / (f"scene_seed{seed}" + (f"_path{variant}" if variant else ""))
@@ -45,12 +51,7 @@ def run_demo(out: Path, seed: int = 7, frames: int = 240, quiet: bool = False, m
     store = MapStore(out / "maps")
     if store.exists(LOCATION):
         store.delete(LOCATION)                    # the demo builds the location from scratch
-    progress = None
-    if not quiet:
-        from tqdm import tqdm
-
-        def progress(it, total=None, desc=""):
-            return tqdm(it, total=total, desc=desc, unit="frame", dynamic_ncols=True)
+    progress = None if quiet else _frame_bar
     runs = [("path 1", "no-hint", first, None), ("path 1", "incremental", first, LOCATION),
             ("path 2", "no-hint", second, None), ("path 2", "revisit", second, LOCATION)]
     rows = []

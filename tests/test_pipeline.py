@@ -439,7 +439,7 @@ def test_landmarks_made_in_the_background_are_the_landmarks_made_in_line(room, m
         out[alongside] = (kfs, pipe.landmarks.landmarks, pipe.stats.summary())
         main = threading.main_thread().name
         assert lm.threads and all((t != main) == alongside for t in lm.threads), lm.threads
-    (a, la, sa), (b, lb, sb) = out[True], out[False]
+    (a, la, sa), (b, lb, _) = out[True], out[False]
     assert len(a) == len(b) >= 3 and all(np.array_equal(x.depth_hw, y.depth_hw) for x, y in zip(a, b))
     assert len(la.points_n3) > 0 and np.array_equal(la.points_n3, lb.points_n3)
     assert np.array_equal(la.desc_n32, lb.desc_n32)
