@@ -125,6 +125,7 @@ def test_a_second_ctrl_c_drops_the_alignment_attempt_in_flight_and_still_saves(m
     maps = MapStore(tmp_path / "maps")
     shutil.copytree(store.root / "room", maps.root / "room")
     before = maps.info("room")
+    handler = signal.getsignal(signal.SIGINT)     # Python's own, or SIG_IGN where started in the background
 
     def interrupted():
         yield from frames[20:]          # the attempt started at the 3rd keyframe is still running here
@@ -142,7 +143,7 @@ def test_a_second_ctrl_c_drops_the_alignment_attempt_in_flight_and_still_saves(m
     assert len(list((tmp_path / "b" / "depth").glob("*.png"))) == s["predicted"] >= 3
     assert (tmp_path / "b" / "mesh.ply").stat().st_size > 1000
     assert maps.info("room")["generation"] == before["generation"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is handler        # given back as it was
 
 
 def test_keyframes_kept_before_the_alignment_are_predicted_again_between_keyframes(model, revisit_room):
