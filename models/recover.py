@@ -21,8 +21,9 @@ optimiser state is not recoverable; the checkpoint restarts it with a learning-r
 A run that is not shipped can be kept the same way, smaller: `--compact RUN --to FILE` writes its
 weights in float16 with its step, sample count and validation history (4.7 MB for `edge`,
 against 28 MB for last.pt with the optimiser), and `--from-compact FILE --out RUN` makes a
-checkpoint of it again, with a fresh optimiser and a warm-up. Only runs still in the no-hint stage:
-a hint stage's hints are not in the file.
+checkpoint of it again, with a fresh optimiser and a warm-up. A hint-stage run's hints and weight
+average (`--ema`) are not in the file: the resumed run makes its hints again from these weights at
+its first step (past `--hint-from`), as `--hint-refresh-every` would, and starts a new average.
 
     python -m models.recover --compact RUN --to FILE.pt
     python -m models.recover --from-compact FILE.pt --out RUN [--warmup 300]
@@ -237,15 +238,12 @@ def compact(run: Path, to: Path) -> dict:
     """A run's last.pt as float16 weights with its step, samples, time and validation history."""
     from .train import CKPT, save_ckpt
     ck = torch.load(Path(run) / CKPT, map_location="cpu", weights_only=False)
-    if ck["state"].get("hints") is not None:
-        raise SystemExit(f"{run}/{CKPT} is in its hint stage (step {ck['state']['step']}): its hints are not "
-                         "kept in a compact file; compact a no-hint-stage checkpoint")
     if Path(to).exists():
         raise SystemExit(f"{to} exists: refusing to overwrite it")
     val = Path(run) / "val.jsonl"
     out = {"format": COMPACT_FORMAT, "version": 1, "config": ck["config"],
            "net": {k: v.half() if v.is_floating_point() else v for k, v in ck["net"].items()},
-           "state": {k: ck["state"][k] for k in ("step", "samples_seen", "train_seconds") if k in ck["state"]},
+           "state": {k: ck["state"][k] for k in ("step", "samples_seen", "train_seconds", "hints") if k in ck["state"]},
            "args": ck.get("args", {}),
            "validation": [json.loads(x) for x in val.read_text().splitlines() if x.strip()] if val.is_file() else []}
     Path(to).parent.mkdir(parents=True, exist_ok=True)
@@ -267,9 +265,10 @@ def from_compact(path: Path, run: Path, warmup: int) -> dict:
     lr = float(c["args"].get("lr", 2e-4))
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     step = int(c["state"]["step"])
+    # hints None: a hint-stage run makes them again from these weights (`models.train`, past --hint-from)
     state = {"step": step, "epoch": 0, "pos": 0, "hints": None, "samples_seen": int(c["state"].get("samples_seen", 0)),
              "train_seconds": float(c["state"].get("train_seconds", 0.0)), "warm_from": step, "warmup": warmup,
-             "recovered_from": str(path)}
+             "recovered_from": str(path), "hints_before": c["state"].get("hints")}
     Path(run).mkdir(parents=True, exist_ok=True)
     ck = {"config": c["config"], "net": net.state_dict(), "opt": opt.state_dict(), "state": state,
           "args": {**c["args"], "recovered_from": str(path)}}

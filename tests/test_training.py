@@ -483,7 +483,8 @@ def test_loader_workers_assemble_the_same_batches_and_train_the_same_weights(syn
 def test_a_compact_file_keeps_a_run_that_resumes_from_it(synth_root, tmp_path):
     """`--compact RUN --to F` keeps the weights in float16 with the run's step and validation
     history; `--from-compact F --out RUN2` makes a checkpoint that `models.train` resumes at that
-    step with a fresh optimiser; hint-stage runs, overwrites and other files are refused."""
+    step with a fresh optimiser (a hint-stage run's hints made again); overwrites and other files
+    are refused."""
     from models.recover import main as recover
     from models.train import main as train
     run = tmp_path / "run"
@@ -509,7 +510,14 @@ def test_a_compact_file_keeps_a_run_that_resumes_from_it(synth_root, tmp_path):
         recover(["--from-compact", str(f), "--out", str(run2)])
     with pytest.raises(SystemExit, match="not a compact"):
         recover(["--from-compact", str(run / "last.pt"), "--out", str(tmp_path / "run3")])
+    # a hint-stage run: kept without its hints, which the resumed run makes again from the weights
     hinted = tmp_path / "hinted"
     assert train(base + ["--out", str(hinted), "--steps", "2", "--hint-from", "1", "--val-every", "100"]) == 0
-    with pytest.raises(SystemExit, match="hint stage"):
-        recover(["--compact", str(hinted), "--to", str(tmp_path / "h.pt")])
+    assert recover(["--compact", str(hinted), "--to", str(tmp_path / "h.pt")]) == 0
+    assert torch.load(tmp_path / "h.pt", weights_only=False)["state"]["hints"] == 1
+    run4 = tmp_path / "run4"
+    assert recover(["--from-compact", str(tmp_path / "h.pt"), "--out", str(run4), "--warmup", "5"]) == 0
+    assert train(base + ["--out", str(run4), "--steps", "3", "--hint-from", "1", "--val-every", "100"]) == 0
+    ck4 = torch.load(run4 / "last.pt", weights_only=False)
+    assert ck4["state"]["step"] == 3 and ck4["state"]["hints"] == 2 and ck4["state"]["hints_before"] == 1
+    assert (run4 / "hints_step2").is_dir() and "hint stage starts" in (run4 / "train.log").read_text()
