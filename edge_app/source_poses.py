@@ -11,12 +11,12 @@ that reads its cost volume correctly is that far off there.
   matches (OpenCV's USAC: 1-4 ms per source, its classic RANSAC 7-30 ms) picks the inliers.
   The given pose passes if their median Sampson distance under it is at most
   `max_epipolar_px` or `epipolar_ratio` times that under the fitted matrix. Exact poses give
-  0.1-0.6 px on rendered rooms; the 7-Scenes poses give 0.3-4 px. A quick pass first, without
-  the fit: 40 % of all the matches (inliers or not) within 0.8 px of the given pose's epipolar
-  lines. Of the sources checked on 7-Scenes and ICL-NUIM it passed 10 of 12 and 109 of 117
-  that the full test passes, and none that it fails; it saves the fit (3-4 ms) where VIO is good. (A fundamental matrix was
+  0.1-0.6 px on rendered rooms; the 7-Scenes poses give 0.3-4 px. (A fundamental matrix was
   tried first: on a rendered room with exact poses its inliers held matches that only a wrong
-  geometry explains, in 3 of 36 checks.)
+  geometry explains, in 3 of 36 checks.) A quick pass comes first, without the fit: 40 % of all
+  the matches (inliers or not) within 0.8 px of the given pose's epipolar lines. Of the sources
+  checked on 7-Scenes and ICL-NUIM it passed 10 of 12 and 109 of 117 that the full test
+  passes, and none that it fails; it saves the fit (3-4 ms) where VIO is good.
 - **Refine** (only where the check fails), `method`:
   - "pnp" (the default): the keyframe's pose against the source's matched features, lifted to
     3D with the source keyframe's own predicted depth (the model's earlier output), by
