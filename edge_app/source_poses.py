@@ -25,7 +25,7 @@ that reads its cost volume correctly is that far off there.
     or it is rejected anyway), and a sampled pose from noisy predicted depth was not; OpenCV's
     EPnP RANSAC took 13 ms per call (its 500 iterations when the depth fits badly), depended on
     OpenCV's global random state, and left a 3 degree jump in a rendered room as it was; from
-    the given pose it takes 1-2 ms and mends it (README). Why only where the check fails: the
+    the given pose it takes a median 1.1 ms and mends it (README). Why only where the check fails: the
     depth carries the model's own scale error, which PnP turns into the pose; refining every
     source took a rendered room with exact poses from Abs Rel .098 to .24.
   - "epipolar": the given pose's rotation and translation direction moved to minimise the
