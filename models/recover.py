@@ -253,7 +253,7 @@ def compact(run: Path, to: Path) -> dict:
 
 def from_compact(path: Path, run: Path, warmup: int) -> dict:
     """RUN/last.pt from a compact file: float32 weights, a fresh AdamW and a `warmup`-step warm-up."""
-    from .train import CKPT, save_ckpt
+    from .train import CKPT
     c = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(c, dict) or c.get("format") != COMPACT_FORMAT:
         raise SystemExit(f"{path}: not a compact weights file ({COMPACT_FORMAT})")
@@ -262,19 +262,28 @@ def from_compact(path: Path, run: Path, warmup: int) -> dict:
         raise SystemExit(f"{ck_path} exists: refusing to overwrite a run's checkpoint")
     net = DoubleTake(CONFIGS[c["config"]])
     net.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in c["net"].items()})
-    lr = float(c["args"].get("lr", 2e-4))
+    # hints None (`restart_checkpoint`): a hint-stage run makes them again from these weights
+    return restart_checkpoint(run, net, c["config"], c["state"], float(c["args"].get("lr", 2e-4)), warmup,
+                              str(path), {**c["args"], "recovered_from": str(path)}, c["validation"],
+                              hints_before=c["state"].get("hints"))
+
+
+def restart_checkpoint(run: Path, net: DoubleTake, config_name: str, saved: dict, lr: float, warmup: int,
+                       recovered_from: str, args: dict, validation: list, **extra) -> dict:
+    """RUN/last.pt for `net` at `saved`'s step (and sample count and training time) with a fresh
+    AdamW, a `warmup`-step warm-up and no hints yet, and `validation` appended to RUN/val.jsonl:
+    what `models.train` resumes from after a recovery."""
+    from .train import CKPT, save_ckpt
+    step = int(saved.get("step", 0))
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    step = int(c["state"]["step"])
-    # hints None: a hint-stage run makes them again from these weights (`models.train`, past --hint-from)
-    state = {"step": step, "epoch": 0, "pos": 0, "hints": None, "samples_seen": int(c["state"].get("samples_seen", 0)),
-             "train_seconds": float(c["state"].get("train_seconds", 0.0)), "warm_from": step, "warmup": warmup,
-             "recovered_from": str(path), "hints_before": c["state"].get("hints")}
+    state = {"step": step, "epoch": 0, "pos": 0, "hints": None, "samples_seen": int(saved.get("samples_seen", 0)),
+             "train_seconds": float(saved.get("train_seconds", 0.0)), "warm_from": step, "warmup": warmup,
+             "recovered_from": recovered_from, **extra}
     Path(run).mkdir(parents=True, exist_ok=True)
-    ck = {"config": c["config"], "net": net.state_dict(), "opt": opt.state_dict(), "state": state,
-          "args": {**c["args"], "recovered_from": str(path)}}
-    save_ckpt(ck_path, ck)
+    ck = {"config": config_name, "net": net.state_dict(), "opt": opt.state_dict(), "state": state, "args": args}
+    save_ckpt(Path(run) / CKPT, ck)
     with open(Path(run) / "val.jsonl", "a") as f:
-        for rec in c["validation"]:
+        for rec in validation:
             f.write(json.dumps(rec) + "\n")
     return ck
 
@@ -307,7 +316,7 @@ def main(argv=None) -> int:
     if a.data is None:
         raise SystemExit("--data DIR is needed to rebuild a checkpoint from a model folder")
     from .data import TrainSet
-    from .train import CKPT, _batch_to, load_split, save_ckpt
+    from .train import CKPT, _batch_to, load_split
 
     manifest = json.loads((a.model / "manifest.json").read_text())
     cfg = CONFIGS[manifest["config"]["name"]]
@@ -332,18 +341,9 @@ def main(argv=None) -> int:
     if max(parity.values()) > 1e-3:
         raise SystemExit(f"recovered network differs from the graphs by {parity}: not writing a checkpoint")
     tr = manifest.get("training", {})
-    step = int(tr.get("steps", 0))
-    opt = torch.optim.AdamW(net.parameters(), lr=float(tr.get("lr", 2e-4)), weight_decay=1e-4)
-    state = {"step": step, "epoch": 0, "pos": 0, "hints": None, "samples_seen": int(tr.get("samples_seen", 0)),
-             "train_seconds": float(tr.get("train_seconds", 0.0)), "warm_from": step, "warmup": a.warmup,
-             "recovered_from": model_id}
-    a.out.mkdir(parents=True, exist_ok=True)
-    save_ckpt(ck, {"config": cfg.name, "net": net.state_dict(), "opt": opt.state_dict(), "state": state,
-                   "args": {"recovered_from": str(a.model)}})
-    with open(a.out / "val.jsonl", "a") as f:
-        for rec in tr.get("validation", []):
-            f.write(json.dumps(rec) + "\n")
-    print(f"wrote {ck} at step {step} (validation history copied to {a.out / 'val.jsonl'})")
+    saved = restart_checkpoint(a.out, net, cfg.name, {**tr, "step": tr.get("steps", 0)}, float(tr.get("lr", 2e-4)),
+                               a.warmup, model_id, {"recovered_from": str(a.model)}, tr.get("validation", []))
+    print(f"wrote {ck} at step {saved['state']['step']} (validation history copied to {a.out / 'val.jsonl'})")
     return 0
 
 
