@@ -10,6 +10,8 @@ from pathlib import Path
 
 os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 
+from .progress import frame_bar  # noqa: E402  (tqdm only; after the environment)
+
 REFINE_POSES_METHODS = ("pnp", "epipolar")      # edge_app.source_poses.METHODS (not imported: cv2)
 REFINE_POSES_HELP = ("check each source's pose relative to the keyframe against the images (ORB, epipolar) and, "
                      "where they disagree, refine it: pnp (the default) against the source's own predicted depth, "
@@ -34,11 +36,6 @@ def _write_json(path: str | None, obj: dict) -> None:
         print(f"wrote {path}")
 
 
-def _progress(iterable, total=None, desc="", disable=False):
-    from tqdm import tqdm
-    return tqdm(iterable, total=total, desc=desc, unit="frame", disable=disable, dynamic_ncols=True)
-
-
 # ---------------------------------------------------------------- data
 def cmd_data_info(args) -> int:
     from .datasets import open_sequence
@@ -58,7 +55,7 @@ def cmd_data_convert(args) -> int:
     bad = []
     with SequenceWriter(args.dst, name=Path(args.src).name, source=f"{seq.format_name}:{args.src}",
                         rgb_ext=".png" if args.png else ".jpg", overwrite=args.overwrite) as w:
-        for i in _progress(range(len(seq)), desc="convert", disable=args.quiet):
+        for i in frame_bar(range(len(seq)), desc="convert", disable=args.quiet):
             try:
                 w.add(seq.read(i))
             except FrameReadError as e:
@@ -90,7 +87,7 @@ def cmd_sim_replay(args) -> int:
     cam = SimulatedCamera(open_sequence(args.path), rate=args.rate, speed=args.speed,
                           faults=FaultConfig.parse(args.faults or ""), seed=args.seed)
     valid = 0
-    for frame in _progress(cam, total=len(cam), desc="replay", disable=args.quiet):
+    for frame in frame_bar(cam, total=len(cam), desc="replay", disable=args.quiet):
         valid += frame.has_valid_pose
     cam.stats["valid_pose"] = valid
     for k, v in cam.stats.items():
@@ -136,7 +133,7 @@ def cmd_run(args) -> int:
     try:
         summary = run_session(source, model, args.mode, args.location, args.out, MapStore(args.maps),
                               ground_truth=None if args.no_metrics else gt,
-                              progress=None if args.quiet else _progress, hint_band_px=args.hint_band,
+                              progress=None if args.quiet else frame_bar, hint_band_px=args.hint_band,
                               relocalise=not args.same_world, marker=marker, landmarks=not args.no_landmarks,
                               align_in_line=args.align_in_line, revise_in_line=args.revise_in_line,
                               refine_poses=args.refine_poses, on_keyframe=None if sender is None else
@@ -253,13 +250,13 @@ def cmd_eval_model(args) -> int:
         from .rooms_eval import evaluate_rooms, format_rooms_modes_table
         res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
             model, seeds, root, args.modes.split(","), args.room_frames,
-            progress=None if args.quiet else _progress, log=_log(args), hint_band_px=args.hint_band,
+            progress=None if args.quiet else frame_bar, log=_log(args), hint_band_px=args.hint_band,
             refine_poses=args.refine_poses))
         print(format_rooms_modes_table(res))
         _write_json(args.json, res)
         return 0
     seq = open_sequence(args.dataset)
-    results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else _progress,
+    results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else frame_bar,
                              frames=args.frames, out_dir=args.keep, hint_band_px=args.hint_band,
                              refine_poses=args.refine_poses)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"
@@ -273,7 +270,7 @@ def cmd_eval_model(args) -> int:
         from .consistency import check_consistency
         from .model_eval import format_split_table, split_by_keyframes
         cons = check_consistency(seq, n_sources=model.sources, frames=args.frames,
-                                 progress=None if args.quiet else _progress)
+                                 progress=None if args.quiet else frame_bar)
         checked = [r["frame_id"] for r in cons["keyframes"]]
         split = split_by_keyframes(results, {"agreeing": [i for i in checked if i not in cons["flagged"]],
                                              "flagged": cons["flagged"]})
@@ -306,12 +303,12 @@ def cmd_eval_hints(args) -> int:
         from .rooms_eval import format_rooms_probe_table, probe_rooms
         res = _with_rooms(args, lambda seeds, root: probe_rooms(
             model, seeds, root, args.wrong_scale, confs, args.room_frames,
-            progress=None if args.quiet else _progress, log=_log(args)))
+            progress=None if args.quiet else frame_bar, log=_log(args)))
         print(format_rooms_probe_table(res))
         _write_json(args.json, res)
         return 0
     res = probe_hints(open_sequence(args.dataset), model, args.wrong_scale, confs, frames=args.frames,
-                      progress=None if args.quiet else _progress, flat=args.flat)
+                      progress=None if args.quiet else frame_bar, flat=args.flat)
     print(format_probe_table(res))
     _write_json(args.json, {"dataset": str(args.dataset), **res})
     return 0
@@ -321,7 +318,7 @@ def cmd_eval_int8(args) -> int:
     from .datasets import open_sequence
     from .model_eval import compare_precisions, format_precisions
     res = compare_precisions(open_sequence(args.dataset), args.model, frames=args.frames, threads=args.threads,
-                             progress=None if args.quiet else _progress)
+                             progress=None if args.quiet else frame_bar)
     print(format_precisions(res))
     _write_json(args.json, {"dataset": str(args.dataset), **res})
     return 0
@@ -332,13 +329,13 @@ def cmd_eval_consistency(args) -> int:
     from .datasets import open_sequence
     seq = open_sequence(args.dataset)
     res = check_consistency(seq, n_sources=args.sources, frames=args.frames,
-                            progress=None if args.quiet else _progress)
+                            progress=None if args.quiet else frame_bar)
     print(format_consistency_table(res))
     out = {"dataset": str(args.dataset), **res}
     if args.pairs:
         import cv2
         from .consistency import format_pairs_table, pairs_image, pairwise_scales
-        pairs = pairwise_scales(seq, frames=args.frames, progress=None if args.quiet else _progress)
+        pairs = pairwise_scales(seq, frames=args.frames, progress=None if args.quiet else frame_bar)
         print("\n" + format_pairs_table(pairs))
         if not cv2.imwrite(str(args.pairs), pairs_image(pairs)):
             raise OSError(f"could not write {args.pairs} (a .png path in a writable folder?)")

@@ -12,14 +12,9 @@ import json
 from pathlib import Path
 
 from .datasets import OwnSequence
+from .progress import frame_bar
 
 LOCATION = "demo-room"
-
-
-def _frame_bar(it, total=None, desc=""):
-    """The sessions' progress bars (tqdm)."""
-    from tqdm import tqdm
-    return tqdm(it, total=total, desc=desc, unit="frame", dynamic_ncols=True)
 
 
 def _scene(out: Path, seed: int, frames: int, variant: int, quiet: bool) -> tuple[OwnSequence, str]:
@@ -51,7 +46,7 @@ def run_demo(out: Path, seed: int = 7, frames: int = 240, quiet: bool = False, m
     store = MapStore(out / "maps")
     if store.exists(LOCATION):
         store.delete(LOCATION)                    # the demo builds the location from scratch
-    progress = None if quiet else _frame_bar
+    progress = None if quiet else frame_bar
     runs = [("path 1", "no-hint", first, None), ("path 1", "incremental", first, LOCATION),
             ("path 2", "no-hint", second, None), ("path 2", "revisit", second, LOCATION)]
     rows = []
