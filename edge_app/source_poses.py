@@ -67,7 +67,7 @@ class SourcePoseConfig:
     fit_px: float = 1.0                  # RANSAC threshold of the fitted essential matrix
     max_epipolar_px: float = 1.0         # the given pose passes below this median Sampson distance...
     epipolar_ratio: float = 2.0          # ...or below this many times the fitted geometry's
-    pnp_bands_px: tuple = (30.0, 10.0, 4.0)   # LM on the matches within each in turn (a 3 degree turn is ~27 px at 640)...
+    pnp_bands_px: tuple = (30.0, 10.0, 4.0)   # LM on the matches within each in turn (3 degrees: 27 px at f 525)...
     pnp_reproj_px: float = VisualConfig.pnp_reproj_px     # ...then within this (3 px, as the visual aligner's)
     min_pnp_inliers: int = 30
     min_depth_m: float = 0.1
@@ -183,7 +183,8 @@ class SourcePoseRefiner:
         uv_cur, uv_src = cur.pts_n2[m[:, 0]].astype(np.float64), src.pts_n2[m[:, 1]].astype(np.float64)
         x_cur, x_src = _normalised(cur.K_33, uv_cur), _normalised(src.K_33, uv_src)
         f_px = float(cur.K_33[0, 0])
-        quick_px = float(np.quantile(sampson_px(x_cur, x_src, essential_of(given), f_px), cfg.quick_fraction))
+        E_given = essential_of(given)
+        quick_px = float(np.quantile(sampson_px(x_cur, x_src, E_given, f_px), cfg.quick_fraction))
         if quick_px <= cfg.quick_px:
             return src.world_T_cam, SourceCheck("agrees", len(m), given_px=quick_px)
         try:
@@ -194,7 +195,7 @@ class SourcePoseRefiner:
             return src.world_T_cam, SourceCheck("few matches", len(m))
         inl = inl.ravel().astype(bool)
         sampson = lambda E_33: float(np.median(sampson_px(x_cur[inl], x_src[inl], E_33, f_px)))
-        given_px, fitted_px = sampson(essential_of(given)), sampson(E[:3])
+        given_px, fitted_px = sampson(E_given), sampson(E[:3])
         check = SourceCheck("agrees", len(m), given_px, fitted_px)
         agrees = lambda px: px <= cfg.max_epipolar_px or px <= cfg.epipolar_ratio * fitted_px
         if agrees(given_px):

@@ -69,6 +69,10 @@ def test_exact_poses_are_kept_and_a_turned_source_is_refined_back(room):
     assert check.status == "few matches" and pose is blank.world_T_cam
     with pytest.raises(ValueError, match="method"):
         SourcePoseRefiner(SourcePoseConfig(method="icp"))
+    # the CLI's choices (written there, not imported: cv2) are these methods
+    from edge_app.cli import REFINE_POSES_METHODS
+    from edge_app.source_poses import METHODS
+    assert REFINE_POSES_METHODS == METHODS
 
 
 def _jumped(frames, from_index: int, deg: float):
