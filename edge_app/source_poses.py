@@ -35,6 +35,10 @@ that reads its cost volume correctly is that far off there.
   than a VIO error could (`max_rotation_change_deg`, `max_translation_change`). On 7-Scenes
   "pnp" helps and "epipolar" does not; after a pose jump in a rendered room it is the other way
   round (README, "Source poses checked against the images").
+- **Length** (either method, where the source has depth): the baseline's length, which the
+  epipolar test cannot see, against the source's predicted depth relative to the usual fit of
+  recent agreeing sources (`_length_checked`); on 7-Scenes it mends the two keyframes whose
+  sources agree in direction but are 1.2-1.6x too long.
 
 Only the relative poses the depth model sees change; the keyframe's own pose (hints, fusion,
 landmarks) stays as given. OpenCV does the features, matching, essential matrix and PnP; the
@@ -74,6 +78,10 @@ class SourcePoseConfig:
     max_rotation_change_deg: float = 4.0
     max_translation_change: tuple = (0.05, 0.5)   # metres, and times the baseline: the larger
     method: str = "pnp"                  # or "epipolar" (see the module docstring)
+    baseline_gain: float = 2.0           # a pose that agrees is rescaled if its best length reprojects this much better...
+    baseline_scales: tuple = (0.5, 2.0)  # ...than the usual (below; lengths searched: times the given; 0 gain = off)
+    baseline_min_change: float = 1.25    # ...and only if its best length is this many times off the usual (either way)
+    baseline_history: tuple = (8, 40)    # the usual: the median best length of the last 40 agreeing poses, once 8 are in
 
 
 @dataclass
@@ -89,6 +97,7 @@ class SourceCheck:
     pnp_inliers: int = 0
     rotation_change_deg: float = 0.0
     translation_change_m: float = 0.0
+    length_scale: float = 1.0            # the baseline length that fits the source's depth best, times the used one
 
 
 def sampson_px(x_cur_n2: np.ndarray, x_src_n2: np.ndarray, E_33: np.ndarray, f_px: float) -> np.ndarray:
@@ -159,13 +168,15 @@ def epipolar_refine(x_cur_n2: np.ndarray, x_src_n2: np.ndarray, src_T_cur: np.nd
 
 class SourcePoseRefiner:
     """`features` once per keyframe (before its depth); `refine` per source, with the
-    source keyframe's predicted depth when there is one."""
+    source keyframe's predicted depth when there is one. One per session: it keeps the recent
+    baseline lengths that fit the predicted depth (`_length_checked`)."""
 
     def __init__(self, config: SourcePoseConfig = SourcePoseConfig()):
         if config.method not in METHODS:
             raise ValueError(f"source pose method must be one of {METHODS}, got {config.method!r}")
         self.config = config
         self._orb = cv2.ORB_create(nfeatures=config.features.n_features)
+        self._usual_scales: list[float] = []     # best length / given, of the recent poses that agree
 
     def features(self, rgb_hw3: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray) -> FrameFeatures:
         return extract_features(rgb_hw3, K_33, world_T_cam, self.config.features, self._orb)
@@ -174,71 +185,121 @@ class SourcePoseRefiner:
                src_depth_K_33: Optional[np.ndarray] = None) -> tuple[np.ndarray, SourceCheck]:
         """(world_T_src to give the depth model for this keyframe, what was done). The poses
         are the features' own (`world_T_cam`, metres, OpenCV axes); the depth is the source's
-        prediction (metres, 0 or NaN = none) with its K."""
-        cfg = self.config
+        prediction (metres, 0 or NaN = none) with its K. Only the source moves, so that its pose
+        relative to the keyframe is the checked one; the keyframe stays where it was."""
         given = invert_T(src.world_T_cam) @ cur.world_T_cam          # src_T_cur
-        m = match(cur.desc_n32, src.desc_n32, cfg.ratio)
-        if len(m) < cfg.min_matches:
+        m = match(cur.desc_n32, src.desc_n32, self.config.ratio)
+        if len(m) < self.config.min_matches:
             return src.world_T_cam, SourceCheck("few matches", len(m))
         uv_cur, uv_src = cur.pts_n2[m[:, 0]].astype(np.float64), src.pts_n2[m[:, 1]].astype(np.float64)
         x_cur, x_src = _normalised(cur.K_33, uv_cur), _normalised(src.K_33, uv_src)
-        f_px = float(cur.K_33[0, 0])
+        X_src, uv = (self._lifted(x_src, uv_cur, src_depth_hw, src_depth_K_33) if src_depth_hw is not None
+                     and src_depth_K_33 is not None else (np.zeros((0, 3)), np.zeros((0, 2))))
+        used, check = self._epipolar_checked(given, cur.K_33, x_cur, x_src, X_src, uv)
+        if check.status != "few matches":
+            used = self._length_checked(used, given, check, X_src, uv, cur.K_33)
+        return (src.world_T_cam if used is given else cur.world_T_cam @ invert_T(used)), check
+
+    def _epipolar_checked(self, given, K_cur_33, x_cur, x_src, X_src, uv_lifted) -> tuple[np.ndarray, SourceCheck]:
+        """(src_T_cur to use: `given` itself where it agrees or cannot be mended, the check);
+        `X_src`, `uv_lifted`: the matches with a source depth (`_lifted`), for PnP."""
+        cfg = self.config
+        f_px = float(K_cur_33[0, 0])
         E_given = essential_of(given)
         quick_px = float(np.quantile(sampson_px(x_cur, x_src, E_given, f_px), cfg.quick_fraction))
         if quick_px <= cfg.quick_px:
-            return src.world_T_cam, SourceCheck("agrees", len(m), given_px=quick_px)
+            return given, SourceCheck("agrees", len(x_cur), given_px=quick_px)
         try:
             E, inl = cv2.findEssentialMat(x_cur, x_src, np.eye(3), cv2.USAC_FAST, 0.999, cfg.fit_px / f_px)
         except cv2.error:                  # degenerate point sets
             E, inl = None, None
         if E is None or E.shape[0] < 3 or inl is None or int(inl.sum()) < cfg.min_matches:
-            return src.world_T_cam, SourceCheck("few matches", len(m))
+            return given, SourceCheck("few matches", len(x_cur))
         inl = inl.ravel().astype(bool)
         sampson = lambda E_33: float(np.median(sampson_px(x_cur[inl], x_src[inl], E_33, f_px)))
         given_px, fitted_px = sampson(E_given), sampson(E[:3])
-        check = SourceCheck("agrees", len(m), given_px, fitted_px)
+        check = SourceCheck("agrees", len(x_cur), given_px, fitted_px)
         agrees = lambda px: px <= cfg.max_epipolar_px or px <= cfg.epipolar_ratio * fitted_px
         if agrees(given_px):
-            return src.world_T_cam, check
+            return given, check
         if cfg.method == "pnp":
-            refined = self._pnp(check, given, uv_cur, cur.K_33, x_src, src_depth_hw, src_depth_K_33)
+            refined = self._pnp(check, given, X_src, uv_lifted, K_cur_33)
             if refined is None:
-                return src.world_T_cam, check
+                return given, check
         else:
             refined = epipolar_refine(x_cur[inl], x_src[inl], given, f_px)
         check.refined_px = sampson(essential_of(refined))
         check.rotation_change_deg = rotation_angle_deg(refined[:3, :3] @ given[:3, :3].T)
         check.translation_change_m = float(np.linalg.norm(refined[:3, 3] - given[:3, 3]))
-        max_move_m = max(cfg.max_translation_change[0], cfg.max_translation_change[1] * np.linalg.norm(given[:3, 3]))
         if (not agrees(check.refined_px) or check.refined_px * cfg.epipolar_ratio > given_px
-                or check.rotation_change_deg > cfg.max_rotation_change_deg or check.translation_change_m > max_move_m):
+                or check.rotation_change_deg > cfg.max_rotation_change_deg
+                or check.translation_change_m > self._max_move_m(given)):
             check.status = "refine rejected"     # e.g. the depth misled PnP
-            return src.world_T_cam, check
+            return given, check
         check.status = "refined"
-        # the source moved so that src_T_cur is the refined one; the keyframe stays where it was
-        return cur.world_T_cam @ invert_T(refined), check
+        return refined, check
 
-    def _pnp(self, check: SourceCheck, given_src_T_cur, uv_cur, K_cur_33, x_src, src_depth_hw,
-             src_depth_K_33) -> Optional[np.ndarray]:
-        """src_T_cur from the given one by PnP of the keyframe's pixels against the source's rays
-        times its predicted depth; None (with `check.status` saying why) when that cannot be had."""
-        cfg = self.config
-        if src_depth_hw is None or src_depth_K_33 is None:
-            check.status = "no depth"
-            return None
-        # the source's matched features in 3D (its camera frame) from its predicted depth
+    def _max_move_m(self, given) -> float:
+        lim = self.config.max_translation_change
+        return max(lim[0], lim[1] * float(np.linalg.norm(given[:3, 3])))
+
+    def _lifted(self, x_src, uv_cur, src_depth_hw, src_depth_K_33) -> tuple[np.ndarray, np.ndarray]:
+        """The matched features of the source in 3D (its camera frame, metres) from its predicted
+        depth, and their pixels in the keyframe: only those with a depth."""
         h, w = src_depth_hw.shape
         uv_d = x_src @ np.asarray(src_depth_K_33)[:2, :2].T + np.asarray(src_depth_K_33)[:2, 2]
         col, row = np.floor(uv_d[:, 0] + 0.5).astype(int), np.floor(uv_d[:, 1] + 0.5).astype(int)
         inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
         z = np.zeros(len(x_src))
         z[inside] = np.nan_to_num(src_depth_hw[row[inside], col[inside]])
-        ok = z > cfg.min_depth_m
-        if ok.sum() < cfg.min_pnp_inliers:
+        ok = z > self.config.min_depth_m
+        return np.hstack([x_src[ok], np.ones((int(ok.sum()), 1))]) * z[ok, None], uv_cur[ok]
+
+    def _length_checked(self, used, given, check: SourceCheck, X_src_n3, uv_cur_n2, K_cur_33) -> np.ndarray:
+        """src_T_cur `used` with its baseline length checked against the source's predicted depth.
+        Why: a pose whose epipolar geometry agrees can still have the wrong length, which the images
+        alone do not show, and a cost volume then puts everything that many times too far or near
+        (two 7-Scenes dev keyframes: 1.4x). The source's depth shows it, up to the model's own
+        scale error: the length along `used`'s direction that reprojects the lifted features best
+        (a grid over `baseline_scales`, errors capped at `pnp_reproj_px`), against the usual best
+        length of the recent poses that agreed (`baseline_history`), which carries the model's
+        scale error and not a pose's. Rescaled to the length over the usual ("rescaled") if that is
+        `baseline_min_change` off, has a median reprojection error `baseline_gain` times lower than
+        the usual length has, and leaves the source within the move limits of `given`. Measuring against the usual length,
+        not 1, matters: a model 0.9x too near on a rendered room with exact poses gave best lengths
+        of 0.8-0.95, and rescaling to them compounded from keyframe to keyframe (README)."""
+        cfg = self.config
+        if cfg.baseline_gain <= 0 or len(X_src_n3) < cfg.min_pnp_inliers:
+            return used
+        history, keep = cfg.baseline_history
+        usual = float(np.median(self._usual_scales[-keep:])) if len(self._usual_scales) >= history else 1.0
+        R, t = used[:3, :3], used[:3, 3]
+        scales = np.append(np.exp(np.linspace(*np.log(cfg.baseline_scales), 71)), usual)
+        X_cur = (X_src_n3[None] - scales[:, None, None] * t) @ R        # R^T (X - s t), per scale
+        z = np.maximum(X_cur[..., 2:3], 1e-6)
+        uv = X_cur[..., :2] / z * np.array([K_cur_33[0, 0], K_cur_33[1, 1]]) + K_cur_33[:2, 2]
+        err = np.where(X_cur[..., 2] > 1e-6, np.linalg.norm(uv - uv_cur_n2, axis=2), np.inf)
+        k = int(np.argmin(np.minimum(err, cfg.pnp_reproj_px).mean(axis=1)))
+        check.length_scale = float(scales[k])
+        rescaled = used.copy()
+        rescaled[:3, 3] = check.length_scale / usual * t
+        move_m = float(np.linalg.norm(rescaled[:3, 3] - given[:3, 3]))
+        if (len(self._usual_scales) < history or abs(np.log(check.length_scale / usual)) < np.log(cfg.baseline_min_change)
+                or np.median(err[k]) * cfg.baseline_gain > np.median(err[-1]) or move_m > self._max_move_m(given)):
+            if used is given and check.status == "agrees":      # kept as it agreed: it tells the usual length
+                self._usual_scales = self._usual_scales[-keep:] + [check.length_scale]
+            return used
+        check.status, check.translation_change_m = "rescaled", move_m
+        return rescaled
+
+    def _pnp(self, check: SourceCheck, given_src_T_cur, X_src, uv, K_cur_33) -> Optional[np.ndarray]:
+        """src_T_cur from the given one by PnP of the keyframe's pixels `uv` against the source's
+        features lifted by its predicted depth (`_lifted`); None (with `check.status` saying why)
+        when that cannot be had."""
+        cfg = self.config
+        if len(X_src) < cfg.min_pnp_inliers:
             check.status = "no depth"
             return None
-        X_src = np.hstack([x_src[ok], np.ones((int(ok.sum()), 1))]) * z[ok, None]
-        uv = uv_cur[ok]
         cur_T_src = invert_T(given_src_T_cur)
         rvec, tvec = cv2.Rodrigues(cur_T_src[:3, :3])[0], cur_T_src[:3, 3].reshape(3, 1).copy()
 

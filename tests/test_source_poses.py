@@ -75,6 +75,39 @@ def test_exact_poses_are_kept_and_a_turned_source_is_refined_back(room):
     assert REFINE_POSES_METHODS == METHODS
 
 
+def test_a_baseline_of_the_wrong_length_is_rescaled_against_the_usual_one(room):
+    """A source whose pose agrees with the images in direction but not in length (VIO's scale
+    off for a moment) is rescaled by its own depth, measured against the length that fitted the
+    recent agreeing sources: here the depth is the ground truth 0.85x (a model that far too near),
+    so a length check against 1 would have rescaled every exact pose too."""
+    r = SourcePoseRefiner()
+    key = room.read(20)
+    cur = r.features(key.rgb_hw3, key.K_33, key.world_T_cam)
+
+    def check(i: int, length: float = 1.0):
+        f = room.read(i)
+        T = np.array(f.world_T_cam, np.float64)
+        T[:3, 3] = key.world_T_cam[:3, 3] + length * (T[:3, 3] - key.world_T_cam[:3, 3])
+        depth, K = _depth_at_output(f)
+        pose, c = r.refine(cur, r.features(f.rgb_hw3, f.K_33, T), depth * 0.85, K)
+        true_T = np.linalg.inv(f.world_T_cam) @ key.world_T_cam
+        got_T = np.linalg.inv(pose) @ key.world_T_cam
+        return c, np.linalg.norm(got_T[:3, 3]) / np.linalg.norm(true_T[:3, 3]), _rel_error(got_T, true_T)[0]
+
+    c, _, _ = check(14, 1.6)
+    assert c.status == "agrees" and c.length_scale < 0.7, c        # no usual length yet: kept
+    for i in range(8, 20):                                          # exact poses: each fits at about 0.85
+        c, length, _ = check(i)
+        assert c.status == "agrees" and 0.8 < c.length_scale < 0.9, (i, c)
+    for wrong in (1.6, 0.75):
+        c, length, rot_deg = check(14, wrong)
+        assert c.status == "rescaled" and abs(length - 1) < 0.05 and rot_deg < 1e-6, (wrong, c, length)
+    c, length, _ = check(14, 1.15)                                  # within a model's own scale error: kept
+    assert c.status == "agrees" and length == pytest.approx(1.15)
+    r.config = SourcePoseConfig(baseline_gain=0)                    # the length check off
+    assert check(14, 1.6)[0].status == "agrees"
+
+
 def _jumped(frames, from_index: int, deg: float):
     """A VIO jump: from `from_index` on the trajectory turned by `deg` about that frame's camera
     centre, so the poses after it agree with one another but not with those before."""
@@ -100,8 +133,9 @@ def test_pipeline_keeps_exact_poses_and_the_keyframes_own(room, model, method):
     plain, _ = run(frames, False)
     checked, st = run(frames, True)
     # exact poses: no source is changed (the check fails for 2-3 of the 36 here, on repeated
-    # textures, but the refined poses are no better and are rejected), so the depth is the same
-    assert "refined" not in st.source_poses and st.source_poses["agrees"] > 20, st.source_poses
+    # textures, but the refined poses are no better and are rejected; no length is off against the
+    # usual one), so the depth is the same
+    assert not {"refined", "rescaled"} & set(st.source_poses) and st.source_poses["agrees"] > 20, st.source_poses
     assert checked.keys() == plain.keys()
     assert all(np.array_equal(checked[i].depth_hw, plain[i].depth_hw) for i in plain)
     assert "source_poses" in st.summary()["stages_ms"] and st.summary()["source_poses"] == st.source_poses
