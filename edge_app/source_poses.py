@@ -86,8 +86,9 @@ class SourcePoseConfig:
 
 @dataclass
 class SourceCheck:
-    """What happened to one source's pose: `status` is "agrees", "refined", or why it was kept
-    as given: unchecked ("few matches") or unrefined ("no depth", "pnp failed", "refine rejected")."""
+    """What happened to one source's pose: `status` is "agrees", "refined", "rescaled" (its
+    baseline's length, `SourcePoseRefiner._length_checked`), or why it was kept as given:
+    unchecked ("few matches") or unrefined ("no depth", "pnp failed", "refine rejected")."""
     status: str
     matches: int = 0
     given_px: float = float("nan")       # median Sampson distance of the fit's inliers under the given pose
@@ -265,9 +266,10 @@ class SourcePoseRefiner:
         length of the recent poses that agreed (`baseline_history`), which carries the model's
         scale error and not a pose's. Rescaled to the length over the usual ("rescaled") if that is
         `baseline_min_change` off, has a median reprojection error `baseline_gain` times lower than
-        the usual length has, and leaves the source within the move limits of `given`. Measuring against the usual length,
-        not 1, matters: a model 0.9x too near on a rendered room with exact poses gave best lengths
-        of 0.8-0.95, and rescaling to them compounded from keyframe to keyframe (README)."""
+        the usual length has, and leaves the source within the move limits of `given`. Measuring
+        against the usual length, not 1, matters: on a rendered room with exact poses, where the
+        model was 0.94x too near, rescaling to the best length itself compounded from keyframe to
+        keyframe down to 0.78x (README)."""
         cfg = self.config
         if cfg.baseline_gain <= 0 or len(X_src_n3) < cfg.min_pnp_inliers:
             return used
