@@ -29,6 +29,16 @@ def test_console_script_installed():
     assert r.stderr.strip() == "edge-app: error: /no/such/folder: no such folder"
 
 
+def test_the_parser_imports_no_heavy_runtime():
+    """Every command builds the whole parser first, so building it must not import Open3D,
+    onnxruntime or torch (seconds each): `edge-app devices --timeout 2` once took 8-12 s on a slow
+    machine because the parser's --rooms default imported the pipeline (2026-12-23)."""
+    code = ("import sys; from edge_app.cli import build_parser; build_parser(); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'open3d', 'onnxruntime', 'torch'}))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert r.stdout.strip() == "[]", r.stdout
+
+
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["data", "info", str(tmp_path / "empty")]) == 2
