@@ -100,11 +100,13 @@ def test_pose_noise_and_drift(long_seq):
 
 
 def test_recorded_rate_paces_and_drops_when_consumer_is_slow(long_seq):
-    cam = SimulatedCamera(long_seq, rate="recorded", speed=4.0, stop=40)  # 40 frames at 120 Hz
+    # 40 frames at their own 30 Hz: a consumer that takes them at once gets every one, paced. (At
+    # 120 Hz, a loaded CI machine reading a frame in over 8 ms lost 11 of 40 as late, 2026-12-23.)
+    cam = SimulatedCamera(long_seq, rate="recorded", speed=1.0, stop=40)
     t0 = time.monotonic()
     n = sum(1 for _ in cam)
     elapsed = time.monotonic() - t0
-    assert n == 40 and elapsed >= 39 / 120 * 0.95
+    assert n == 40 and elapsed >= 39 / 30 * 0.95, (n, cam.stats, elapsed)
     slow = SimulatedCamera(long_seq, rate="recorded", speed=4.0, stop=40)
     got = 0
     for _ in slow:
