@@ -16,12 +16,11 @@ from typing import TYPE_CHECKING, Callable, Optional, Sequence
 
 import numpy as np
 
-from .datasets import open_sequence
-
 if TYPE_CHECKING:
     from .depth_model import DepthModel
-# The scoring code (the pipeline, hence Open3D: seconds to import) is imported where it runs:
-# the CLI reads this module's defaults to build its parser, for every command.
+# The scoring code (the pipeline, hence Open3D: seconds to import) and the dataset readers (cv2)
+# are imported where they run: the CLI reads this module's defaults to build its parser, for
+# every command.
 
 DEFAULT_ROOMS = (27182, 31415, 16180, 24601, 77777)
 ROOM_FRAMES = 40
@@ -72,6 +71,7 @@ def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequenc
     """{"rooms": [{"seed", "path", "results" (as `evaluate_modes`)}], "modes", "summary": {mode:
     {"abs_rel" (mean over rooms), "change_pct" (mean over rooms of the change against no hint,
     when no-hint was run), "better" (rooms where it beat no hint)}}}."""
+    from .datasets import open_sequence
     from .model_eval import evaluate_modes
     rooms = []
     for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log)):
@@ -122,6 +122,7 @@ def probe_rooms(model: DepthModel, seeds: Sequence[int], root, wrong_scale: floa
                 progress: Optional[Callable] = None, log: Callable = print) -> dict:
     """`probe_hints` on each room: {"rooms": [{"seed", "path", **probe, "effect": hint_effect}],
     "passed": {"correct_lowers": {conf: rooms}, "wrong_less_at_low": rooms}, ...}."""
+    from .datasets import open_sequence
     from .hint_probe import hint_effect, probe_hints
     rooms = []
     for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log)):
