@@ -46,6 +46,7 @@ Sampson distance is written here because OpenCV has it only one point pair at a 
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Optional
 
@@ -53,7 +54,7 @@ import cv2
 import numpy as np
 
 from .geometry import invert_T, rotation_angle_deg, skew
-from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match
+from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match, project
 
 
 METHODS = ("pnp", "epipolar")
@@ -177,7 +178,8 @@ class SourcePoseRefiner:
             raise ValueError(f"source pose method must be one of {METHODS}, got {config.method!r}")
         self.config = config
         self._orb = cv2.ORB_create(nfeatures=config.features.n_features)
-        self._usual_scales: list[float] = []     # best length / given, of the recent poses that agree
+        # best length / given, of the recent poses that agree
+        self._usual_scales: deque = deque(maxlen=config.baseline_history[1])
 
     def features(self, rgb_hw3: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray) -> FrameFeatures:
         return extract_features(rgb_hw3, K_33, world_T_cam, self.config.features, self._orb)
@@ -269,27 +271,26 @@ class SourcePoseRefiner:
         the usual length has, and leaves the source within the move limits of `given`. Measuring
         against the usual length, not 1, matters: on a rendered room with exact poses, where the
         model was 0.94x too near, rescaling to the best length itself compounded from keyframe to
-        keyframe down to 0.78x (README)."""
+        keyframe down to 0.77x (README)."""
         cfg = self.config
         if cfg.baseline_gain <= 0 or len(X_src_n3) < cfg.min_pnp_inliers:
             return used
-        history, keep = cfg.baseline_history
-        usual = float(np.median(self._usual_scales[-keep:])) if len(self._usual_scales) >= history else 1.0
+        usual = float(np.median(self._usual_scales)) if len(self._usual_scales) >= cfg.baseline_history[0] else None
         R, t = used[:3, :3], used[:3, 3]
-        scales = np.append(np.exp(np.linspace(*np.log(cfg.baseline_scales), 71)), usual)
+        scales = np.append(np.exp(np.linspace(*np.log(cfg.baseline_scales), 71)), usual or 1.0)
         X_cur = (X_src_n3[None] - scales[:, None, None] * t) @ R        # R^T (X - s t), per scale
-        z = np.maximum(X_cur[..., 2:3], 1e-6)
-        uv = X_cur[..., :2] / z * np.array([K_cur_33[0, 0], K_cur_33[1, 1]]) + K_cur_33[:2, 2]
-        err = np.where(X_cur[..., 2] > 1e-6, np.linalg.norm(uv - uv_cur_n2, axis=2), np.inf)
+        uv, z = project(K_cur_33, np.eye(4), X_cur.reshape(-1, 3))
+        err = np.linalg.norm(uv.reshape(X_cur.shape[:2] + (2,)) - uv_cur_n2, axis=2)
+        err[z.reshape(X_cur.shape[:2]) <= 1e-6] = np.inf
         k = int(np.argmin(np.minimum(err, cfg.pnp_reproj_px).mean(axis=1)))
         check.length_scale = float(scales[k])
         rescaled = used.copy()
-        rescaled[:3, 3] = check.length_scale / usual * t
+        rescaled[:3, 3] = check.length_scale / (usual or 1.0) * t
         move_m = float(np.linalg.norm(rescaled[:3, 3] - given[:3, 3]))
-        if (len(self._usual_scales) < history or abs(np.log(check.length_scale / usual)) < np.log(cfg.baseline_min_change)
+        if (usual is None or abs(np.log(check.length_scale / usual)) < np.log(cfg.baseline_min_change)
                 or np.median(err[k]) * cfg.baseline_gain > np.median(err[-1]) or move_m > self._max_move_m(given)):
             if used is given and check.status == "agrees":      # kept as it agreed: it tells the usual length
-                self._usual_scales = self._usual_scales[-keep:] + [check.length_scale]
+                self._usual_scales.append(check.length_scale)
             return used
         check.status, check.translation_change_m = "rescaled", move_m
         return rescaled
