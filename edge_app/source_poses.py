@@ -7,7 +7,8 @@ good. On the 7-Scenes dev frames the images of 4 of the 15 keyframes agree with 
 that reads its cost volume correctly is that far off there.
 
 - **Check** (needs no depth): ORB features of the keyframe and the source (the landmarks'
-  features, `visual_reloc.extract_features`) are matched; an essential matrix fitted to the
+  features, `visual_reloc.extract_features`) are matched (`match_features`: the landmarks
+  then reuse the match with the keyframe before); an essential matrix fitted to the
   matches (OpenCV's USAC: 1-4 ms per source, its classic RANSAC 7-30 ms) picks the inliers.
   The given pose passes if their median Sampson distance under it is at most
   `max_epipolar_px` or `epipolar_ratio` times that under the fitted matrix. Exact poses give
@@ -54,7 +55,7 @@ import cv2
 import numpy as np
 
 from .geometry import invert_T, rotation_angle_deg, skew
-from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match, project
+from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match_features, project
 
 
 METHODS = ("pnp", "epipolar")
@@ -191,7 +192,7 @@ class SourcePoseRefiner:
         prediction (metres, 0 or NaN = none) with its K. Only the source moves, so that its pose
         relative to the keyframe is the checked one; the keyframe stays where it was."""
         given = invert_T(src.world_T_cam) @ cur.world_T_cam          # src_T_cur
-        m = match(cur.desc_n32, src.desc_n32, self.config.ratio)
+        m = match_features(cur, src, self.config.ratio)    # the landmarks reuse the one with the keyframe before
         if len(m) < self.config.min_matches:
             return src.world_T_cam, SourceCheck("few matches", len(m))
         uv_cur, uv_src = cur.pts_n2[m[:, 0]].astype(np.float64), src.pts_n2[m[:, 1]].astype(np.float64)

@@ -32,6 +32,7 @@ import hashlib
 import io
 import threading
 import time
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -118,6 +119,9 @@ class FrameFeatures:
     # the feature scale) and camera z (metres); sparse but accurate depth, from poses alone
     sample_uv_n2: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     sample_z_n: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # `match_features` results with this keyframe as the query: id(other) -> (weak ref to other,
+    # ratio, pairs); weak, or every keyframe would keep the ones before it alive through its sources
+    matched: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 def extract_features(rgb_hw3: np.ndarray, K_33: np.ndarray, world_T_cam: np.ndarray,
@@ -148,6 +152,27 @@ def match(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
     knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_a, desc_b, k=2)
     out = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
     return np.array(out, np.int64).reshape(-1, 2)
+
+
+MATCHES_KEPT = 8                        # per keyframe: its sources and the keyframe before it
+
+
+def match_features(query: FrameFeatures, train: FrameFeatures, ratio: float) -> np.ndarray:
+    """`match` of two keyframes' descriptors, kept on `query` (the last `MATCHES_KEPT` pairs) so
+    that the next caller with the same pair and ratio gets the same pairs without matching
+    again. Why: with the source-pose check on, it and the landmarks both match each keyframe
+    with the one before it, and a brute-force match of 1,500 ORB features takes 3.7 ms (a Xeon
+    with AVX-512) to 13-25 ms (an AMD EPYC with AVX2) per pair on 2 cores (README). The pairs
+    are read-only: every caller gets the same array."""
+    hit = query.matched.get(id(train))
+    if hit is not None and hit[0]() is train and hit[1] == ratio:
+        return hit[2]
+    m = match(query.desc_n32, train.desc_n32, ratio)
+    m.flags.writeable = False
+    query.matched[id(train)] = (weakref.ref(train), ratio, m)
+    while len(query.matched) > MATCHES_KEPT:
+        del query.matched[next(iter(query.matched))]
+    return m
 
 
 def project(K_33: np.ndarray, cam_T_world: np.ndarray, pts_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +300,7 @@ class LandmarkBuilder:
     def _triangulate(self, a: FrameFeatures, b: FrameFeatures) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points (world), descriptors and b's feature indices of the matches kept."""
         cfg = self.config
-        m = match(b.desc_n32, a.desc_n32, cfg.ratio)
+        m = match_features(b, a, cfg.ratio)
         if len(m) < 8:
             return np.zeros((0, 3), np.float32), np.zeros((0, DESC_BYTES), np.uint8), np.zeros(0, np.int64)
         ib, ia = m[:, 0], m[:, 1]
@@ -622,5 +647,5 @@ class FirstAccepted:
         return self._each(lambda a: a.observe(features) if hasattr(a, "observe") else None)
 
 
-__all__ = ["VisualConfig", "FrameFeatures", "same_features", "Landmarks", "LandmarkBuilder", "LandmarkError", "VisualAligner",
-           "FirstAccepted", "extract_features", "LANDMARKS_FILE", "alignment_error"]
+__all__ = ["VisualConfig", "FrameFeatures", "same_features", "match_features", "Landmarks", "LandmarkBuilder",
+           "LandmarkError", "VisualAligner", "FirstAccepted", "extract_features", "LANDMARKS_FILE", "alignment_error"]

@@ -212,3 +212,30 @@ def test_landmarks_take_the_checks_features_when_made_alike(room, model, monkeyp
     assert keyframes and len(pipe.landmarks.landmarks.points_n3) > 100
     shared = n_features == vr.VisualConfig().n_features
     assert len(calls) == (0 if shared else pipe.stats.keyframes), (len(calls), pipe.stats.keyframes)
+
+
+def test_landmarks_take_the_checks_match_with_the_keyframe_before(room, model, monkeypatch):
+    """The source-pose check and the landmarks both match each keyframe with the one before it:
+    matched once (`match_features`), with the same landmarks as when each matches on its own."""
+    import edge_app.visual_reloc as vr
+    calls = []
+    real = vr.match
+    monkeypatch.setattr(vr, "match", lambda *a, **k: calls.append(1) or real(*a, **k))
+
+    def run():
+        calls.clear()
+        pipe = DepthPipeline(model, "no-hint", landmarks=vr.LandmarkBuilder(), pose_refiner=SourcePoseRefiner())
+        for i in range(24):
+            pipe.process(room.read(i))
+        pipe.finish()
+        checked = sum(n for s, n in pipe.stats.source_poses.items() if s != "unchecked")
+        return pipe, checked, len(calls)
+
+    pipe, checked, n_shared = run()
+    assert pipe.stats.keyframes >= 4 and checked >= 4
+    assert n_shared == checked, (n_shared, checked)        # none more for the landmarks
+    monkeypatch.setattr(vr, "MATCHES_KEPT", 0)              # nothing kept: each matches on its own
+    alone, checked_alone, n_alone = run()
+    assert checked_alone == checked and n_alone == checked + alone.stats.keyframes - 1
+    np.testing.assert_array_equal(pipe.landmarks.landmarks.points_n3, alone.landmarks.landmarks.points_n3)
+

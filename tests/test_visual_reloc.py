@@ -322,3 +322,25 @@ def test_revisit_session_relocalises_from_landmarks_end_to_end(kitchen, tmp_path
     assert rec["method"] == "visual" and rec["inliers"] >= VisualConfig().min_inliers
     assert len(store.load_landmarks("kitchen")) > n_first
     assert r["hint_coverage_mean"] > 0.2
+
+
+def test_a_kept_match_is_served_again_and_keeps_no_keyframe_alive():
+    """`match_features` serves the same pair and ratio from the query's keyframe, matches again
+    for another ratio, and holds the other keyframe only weakly (every keyframe would otherwise
+    keep all the ones before it alive through its sources)."""
+    import gc
+    import weakref
+    from edge_app.visual_reloc import FrameFeatures, match, match_features
+    rng = np.random.default_rng(0)
+    desc = rng.integers(0, 256, (300, 32), dtype=np.uint8)
+    near = desc ^ (rng.random(desc.shape) < 0.02).astype(np.uint8)      # ~5 of 256 bits flipped
+    pts = rng.uniform(0, 600, (300, 2)).astype(np.float32)
+    a, b = (FrameFeatures(pts, d, np.eye(3), np.eye(4)) for d in (desc, near))
+    m = match_features(b, a, 0.8)
+    assert len(m) > 250 and np.array_equal(m, match(near, desc, 0.8))
+    assert match_features(b, a, 0.8) is m and not m.flags.writeable
+    assert match_features(b, a, 0.7) is not m
+    gone = weakref.ref(a)
+    del a
+    gc.collect()
+    assert gone() is None
