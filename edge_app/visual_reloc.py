@@ -161,9 +161,10 @@ def match_features(query: FrameFeatures, train: FrameFeatures, ratio: float) -> 
     """`match` of two keyframes' descriptors, kept on `query` (the last `MATCHES_KEPT` pairs) so
     that the next caller with the same pair and ratio gets the same pairs without matching
     again. Why: with the source-pose check on, it and the landmarks both match each keyframe
-    with the one before it, and a brute-force match of 1,500 ORB features takes 3.7 ms (a Xeon
-    with AVX-512) to 12-25 ms (an AMD EPYC with AVX2) per pair on 2 cores (README). The pairs
-    are read-only: every caller gets the same array."""
+    with the one before it (and offline's pass 2 checks many of pass 1's pairs), and a
+    brute-force match of 1,500 ORB features takes 3.7 ms (a Xeon with AVX-512) to 12-25 ms (an
+    AMD EPYC with AVX2) per pair on 2 cores (README). The pairs are read-only: every caller
+    gets the same array."""
     hit = query.matched.get(id(train))
     if hit is not None and hit[0]() is train and hit[1] == ratio:
         return hit[2]

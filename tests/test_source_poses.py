@@ -238,4 +238,3 @@ def test_landmarks_take_the_checks_match_with_the_keyframe_before(room, model, m
     alone, checked_alone, n_alone = run()
     assert checked_alone == checked and n_alone == checked + alone.stats.keyframes - 1
     np.testing.assert_array_equal(pipe.landmarks.landmarks.points_n3, alone.landmarks.landmarks.points_n3)
-
