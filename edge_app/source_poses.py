@@ -55,7 +55,7 @@ import cv2
 import numpy as np
 
 from .geometry import invert_T, rotation_angle_deg, skew
-from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match_features, project
+from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match_features, project_camera
 
 
 METHODS = ("pnp", "epipolar")
@@ -280,7 +280,7 @@ class SourcePoseRefiner:
         R, t = used[:3, :3], used[:3, 3]
         scales = np.append(np.exp(np.linspace(*np.log(cfg.baseline_scales), 71)), usual or 1.0)
         X_cur = (X_src_n3[None] - scales[:, None, None] * t) @ R        # R^T (X - s t), per scale
-        uv, z = project(K_cur_33, np.eye(4), X_cur.reshape(-1, 3))
+        uv, z = project_camera(K_cur_33, X_cur.reshape(-1, 3))
         err = np.linalg.norm(uv.reshape(X_cur.shape[:2] + (2,)) - uv_cur_n2, axis=2)
         err[z.reshape(X_cur.shape[:2]) <= 1e-6] = np.inf
         k = int(np.argmin(np.minimum(err, cfg.pnp_reproj_px).mean(axis=1)))

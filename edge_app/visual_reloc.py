@@ -178,10 +178,13 @@ def match_features(query: FrameFeatures, train: FrameFeatures, ratio: float) -> 
 
 def project(K_33: np.ndarray, cam_T_world: np.ndarray, pts_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (N, 2) and camera depths (N,) of world points."""
-    pc = transform_points(cam_T_world, pts_n3)
-    z = pc[:, 2]
-    uv = pc @ np.asarray(K_33).T
-    return uv[:, :2] / np.where(np.abs(uv[:, 2:]) > 1e-9, uv[:, 2:], 1e-9), z
+    return project_camera(K_33, transform_points(cam_T_world, pts_n3))
+
+
+def project_camera(K_33: np.ndarray, pts_cam_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and depths (N,) of points already in the camera's frame (metres, OpenCV axes)."""
+    uv = pts_cam_n3 @ np.asarray(K_33).T
+    return uv[:, :2] / np.where(np.abs(uv[:, 2:]) > 1e-9, uv[:, 2:], 1e-9), pts_cam_n3[:, 2]
 
 
 # ---------------------------------------------------------------- landmarks
@@ -649,4 +652,5 @@ class FirstAccepted:
 
 
 __all__ = ["VisualConfig", "FrameFeatures", "same_features", "match_features", "Landmarks", "LandmarkBuilder",
-           "LandmarkError", "VisualAligner", "FirstAccepted", "extract_features", "LANDMARKS_FILE", "alignment_error"]
+           "LandmarkError", "VisualAligner", "FirstAccepted", "extract_features", "project", "project_camera", "LANDMARKS_FILE",
+           "alignment_error"]
