@@ -15,13 +15,13 @@
 # Only the no-hint stage can run there: the hint stage fuses TSDFs with Open3D (here).
 # Knobs (environment): BUDGET_S (whole script, default 560), ROOMS (160), VAL (4), FRAMES (120),
 # RENDER_S (most seconds for rendering, default 200), BATCH (16), LR (4e-4), WORKERS (8),
-# DEVICE (cuda), RAYCASTER (torch-cuda), WORK (/tmp/devtrain), PYTHON (python3), INSET_BAKE (1: the
-# rooms of generator 1.2 without the dark creases of the shipped model's training rooms; 0: as those),
-# LOOK_AROUND (0.25: the share of path legs that turn from almost the same spot, `models.scenes
-# --look-around`; 0: the shipped model's plain paths), EMA (unset: off; e.g. 0.998, `models.train
-# --ema`; the weight average makes last.pt 9.5 MB larger, which a resumed run carries too). The
-# defaults render the rooms of the CPU run started on 2026-12-18 (/tmp/s15/runL there), so that
-# `prepare RUN` can resume it here.
+# DEVICE (cuda), RAYCASTER (torch-cuda), WORK (/tmp/devtrain), PYTHON (python3), INSET_BAKE (0: the
+# shipped model's training rooms, with the dark creases of generator 1.0/1.1; 1: generator 1.2
+# without them), LOOK_AROUND (0: the shipped model's plain paths; e.g. 0.25: the share of path legs
+# that turn from almost the same spot, `models.scenes --look-around`), EMA (unset: off; e.g. 0.998,
+# `models.train --ema`; the weight average makes last.pt 9.5 MB larger, which a resumed run carries
+# too). The defaults render the shipped model's rooms: of the four CPU runs to step ~4000, the two on
+# them scored best on the 7-Scenes dev frames (README, "A second run of the shipped recipe").
 # A CPU rehearsal here:
 #   OUT=/tmp/o PYTHON=.venv/bin/python DEVICE=cpu RAYCASTER=open3d ROOMS=2 VAL=1 FRAMES=14 BATCH=2 WORKERS=2 \
 #     bash models/device_train.sh train
@@ -49,8 +49,8 @@ train)
   BUDGET_S=${BUDGET_S:-560}; ROOMS=${ROOMS:-160}; VAL=${VAL:-4}; FRAMES=${FRAMES:-120}
   RENDER_S=${RENDER_S:-200}; BATCH=${BATCH:-16}; LR=${LR:-4e-4}; WORKERS=${WORKERS:-8}
   DEVICE=${DEVICE:-cuda}; RAYCASTER=${RAYCASTER:-torch-cuda}; WORK=${WORK:-/tmp/devtrain}; PY=${PYTHON:-python3}
-  room_opts=(); [ "${INSET_BAKE:-1}" = 1 ] && room_opts=(--inset-bake)
-  room_opts+=(--look-around "${LOOK_AROUND:-0.25}")
+  room_opts=(); [ "${INSET_BAKE:-0}" = 1 ] && room_opts=(--inset-bake)
+  room_opts+=(--look-around "${LOOK_AROUND:-0}")
   export PYTHONUNBUFFERED=1
   t0=$(date +%s)
   left() { echo $(( BUDGET_S - ($(date +%s) - t0) )); }
