@@ -102,6 +102,12 @@ def transform_points(a_T_b: np.ndarray, pts_b_n3: np.ndarray) -> np.ndarray:
     return pts_b_n3 @ a_T_b[:3, :3].T + a_T_b[:3, 3]
 
 
+def project_camera(K_33: np.ndarray, pts_cam_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and depths (N,) of points already in the camera's frame (metres, OpenCV axes)."""
+    uv = pts_cam_n3 @ np.asarray(K_33).T
+    return uv[:, :2] / np.where(np.abs(uv[:, 2:]) > 1e-9, uv[:, 2:], 1e-9), pts_cam_n3[:, 2]
+
+
 def project_to_depth(pts_cam_n3: np.ndarray, K_33: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
     """Z-buffered depth image (float32 metres, 0 = empty) of camera-frame points, each point
     rounded to its nearest pixel and the nearest point kept per pixel."""

@@ -54,8 +54,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .geometry import invert_T, rotation_angle_deg, skew
-from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match_features, project_camera
+from .geometry import invert_T, project_camera, rotation_angle_deg, skew
+from .visual_reloc import FrameFeatures, VisualConfig, extract_features, match_features
 
 
 METHODS = ("pnp", "epipolar")

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 
 from .frame import scale_K
-from .geometry import invert_T, transform_points
+from .geometry import invert_T, project_camera, transform_points
 from .relocalise import AlignerProgress, Alignment, alignment_error
 
 LANDMARKS_FILE = "landmarks.npz"
@@ -179,12 +179,6 @@ def match_features(query: FrameFeatures, train: FrameFeatures, ratio: float) -> 
 def project(K_33: np.ndarray, cam_T_world: np.ndarray, pts_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (N, 2) and camera depths (N,) of world points."""
     return project_camera(K_33, transform_points(cam_T_world, pts_n3))
-
-
-def project_camera(K_33: np.ndarray, pts_cam_n3: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (N, 2) and depths (N,) of points already in the camera's frame (metres, OpenCV axes)."""
-    uv = pts_cam_n3 @ np.asarray(K_33).T
-    return uv[:, :2] / np.where(np.abs(uv[:, 2:]) > 1e-9, uv[:, 2:], 1e-9), pts_cam_n3[:, 2]
 
 
 # ---------------------------------------------------------------- landmarks
@@ -652,5 +646,5 @@ class FirstAccepted:
 
 
 __all__ = ["VisualConfig", "FrameFeatures", "same_features", "match_features", "Landmarks", "LandmarkBuilder",
-           "LandmarkError", "VisualAligner", "FirstAccepted", "extract_features", "project", "project_camera", "LANDMARKS_FILE",
+           "LandmarkError", "VisualAligner", "FirstAccepted", "extract_features", "project", "LANDMARKS_FILE",
            "alignment_error"]
