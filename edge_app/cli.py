@@ -13,6 +13,9 @@ os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
 from .progress import frame_bar  # noqa: E402  (tqdm only; after the environment)
 
 REFINE_POSES_METHODS = ("pnp", "epipolar")      # edge_app.source_poses.METHODS (not imported: cv2)
+MAP_SCALE_HELP = ("multiply each hinted prediction by its median ratio to the hint, so that a keyframe whose "
+                  "source poses put it at the wrong scale does not enter the map so (edge_app.map_scale; not in the "
+                  "paper, off by default)")
 REFINE_POSES_HELP = ("check each source's pose relative to the keyframe against the images (ORB, epipolar) and, "
                      "where they disagree, refine it: pnp (the default) against the source's own predicted depth, "
                      "or epipolar (rotation and direction from the matches); the keyframes' own poses stay as "
@@ -136,7 +139,8 @@ def cmd_run(args) -> int:
                               progress=None if args.quiet else frame_bar, hint_band_px=args.hint_band,
                               relocalise=not args.same_world, marker=marker, landmarks=not args.no_landmarks,
                               align_in_line=args.align_in_line, revise_in_line=args.revise_in_line,
-                              refine_poses=args.refine_poses, on_keyframe=None if sender is None else
+                              refine_poses=args.refine_poses, map_scale=args.map_scale,
+                              on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
         if sender is not None:
@@ -241,8 +245,9 @@ def cmd_eval_model(args) -> int:
     from .depth_model import DepthModel
     from .model_eval import evaluate_modes, format_modes_table
     model = DepthModel(args.model, args.precision, threads=args.threads)
-    if args.record and (args.hint_band or args.refine_poses):
-        raise ValueError("--record stores the default pipeline's figures: leave --hint-band and --refine-poses out")
+    if args.record and (args.hint_band or args.refine_poses or args.map_scale):
+        raise ValueError("--record stores the default pipeline's figures: leave --hint-band, --refine-poses "
+                         "and --map-scale out")
     if args.rooms is not None:
         if args.record or args.consistency or args.keep or args.frames:
             raise ValueError("--record, --consistency, --keep and --frames take one --dataset, not --rooms "
@@ -251,20 +256,25 @@ def cmd_eval_model(args) -> int:
         res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
             model, seeds, root, args.modes.split(","), args.room_frames,
             progress=None if args.quiet else frame_bar, log=_log(args), hint_band_px=args.hint_band,
-            refine_poses=args.refine_poses))
+            refine_poses=args.refine_poses, map_scale=args.map_scale))
         print(format_rooms_modes_table(res))
         _write_json(args.json, res)
         return 0
     seq = open_sequence(args.dataset)
     results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else frame_bar,
                              frames=args.frames, out_dir=args.keep, hint_band_px=args.hint_band,
-                             refine_poses=args.refine_poses)
+                             refine_poses=args.refine_poses, map_scale=args.map_scale)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"
                              + (f", hints withheld within {args.hint_band} px of depth edges" if args.hint_band else "")
-                             + (f", source poses refined ({args.refine_poses})" if args.refine_poses else "")))
+                             + (f", source poses refined ({args.refine_poses})" if args.refine_poses else "")
+                             + (", hinted predictions scaled to the map" if args.map_scale else "")))
     if args.refine_poses:
         outcome = lambda r: ", ".join(f"{k} {v}" for k, v in r.get("source_poses", {}).items())
         print("source poses: " + "; ".join(f"{r['mode']}: {outcome(r)}" for r in results))
+    if args.map_scale:
+        scaled = lambda r: (f"{r['map_scale']['scaled']} scaled, median x{r['map_scale']['median']:.3f} "
+                            f"({r['map_scale']['min']:.3f}-{r['map_scale']['max']:.3f})" if "map_scale" in r else "none scaled")
+        print("map scale: " + "; ".join(f"{r['mode']}: {scaled(r)}" for r in results if r["mode"] != "no-hint"))
     extra = {}
     if args.consistency:
         from .consistency import check_consistency
@@ -281,7 +291,7 @@ def cmd_eval_model(args) -> int:
         extra = {"consistency": {"flagged": cons["flagged"], "geometry_abs_rel": cons["geometry_abs_rel"],
                                  "split": split}}
     _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "hint_band_px": args.hint_band,
-                            "refine_poses": args.refine_poses, "results": results, **extra})
+                            "refine_poses": args.refine_poses, "map_scale": args.map_scale, "results": results, **extra})
     if args.record:
         from .model_eval import record_in_manifest
         key = record_in_manifest(args.model, args.record, args.precision, results, str(args.dataset))
@@ -557,6 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="withhold hints within N px of depth edges, as `run --hint-band` (0: the paper's renderer)")
     p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help=REFINE_POSES_HELP)
+    p.add_argument("--map-scale", action="store_true", help=MAP_SCALE_HELP)
     p.add_argument("--consistency", action="store_true",
                    help="also score each mode separately over the keyframes whose images agree with the "
                         "ground truth and poses and over those `eval consistency` flags")
@@ -620,6 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hint-band", type=int, default=0, help="withhold hints within N px of depth edges")
     p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help=REFINE_POSES_HELP)
+    p.add_argument("--map-scale", action="store_true", help=MAP_SCALE_HELP)
     p.add_argument("--same-world", action="store_true",
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")

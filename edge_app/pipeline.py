@@ -1,7 +1,10 @@
 """The pipeline: frames in, keyframes chosen, hints rendered, depth predicted, fused, results out.
 
 source -> `KeyframeBuffer` -> [`SourcePoseRefiner`] -> `TsdfMap.render` (hint) -> `DepthModel` ->
-`TsdfMap.integrate`. This is the only module that knows all of them. With a `pose_refiner`
+[`scale_to_map`] -> `TsdfMap.integrate`. This is the only module that knows all of them. With a
+`map_scale` config (`edge_app.map_scale`, off by default, not in the paper) a hinted prediction
+is multiplied by its median ratio to the hint before it is used (the session's own map takes it
+unscaled, a revisit's stored map scaled: `DepthPipeline._to_fuse`). With a `pose_refiner`
 (`edge_app.source_poses`), each source's pose relative to the keyframe is checked against the
 images and, where they disagree, refined (PnP against the source's own predicted depth, or
 epipolar) before the model sees it; the keyframes' own poses stay as given. Modes (DESIGN.md §3):
@@ -36,6 +39,7 @@ import numpy as np
 from .depth_model import DepthModel, Prepared
 from .frame import Frame
 from .keyframes import KeyframeBuffer, source_penalty
+from .map_scale import MapScaleConfig, scale_to_map
 from .tsdf_map import TsdfMap
 from .visual_reloc import same_features
 from .workers import worker
@@ -44,7 +48,7 @@ MODES = ("incremental", "revisit", "offline", "no-hint")
 HINT_MIN_CONFIDENCE = 0.025     # incremental: weaker voxels give no hint (DESIGN.md §3); revisit and
                                 # offline hint from a whole earlier pass, like the training's full-TSDF hints
 REVISIT_CONFLICT_DECAY = 0.5    # revisit: stored weight x this where a new observation disagrees
-STAGES = ("decode", "keyframe", "source_poses", "hint_render", "encoder", "predict", "fusion", "landmarks", "visual",
+STAGES = ("decode", "keyframe", "source_poses", "hint_render", "encoder", "predict", "map_scale", "fusion", "landmarks", "visual",
           "relocalise", "marker", "revise", "save")
 
 
@@ -57,6 +61,12 @@ class Keyframe:
     world_T_cam: np.ndarray
     hint_coverage: float          # fraction of output pixels that had a hint
     timings_ms: dict
+    map_scale: Optional[float] = None   # the factor `scale_to_map` applied, None where it did not
+
+    @property
+    def model_depth_hw(self) -> np.ndarray:
+        """The model's own prediction (metres), before `scale_to_map`."""
+        return self.depth_hw if self.map_scale is None else self.depth_hw / np.float32(self.map_scale)
 
 
 @dataclass
@@ -71,6 +81,7 @@ class PipelineStats:
     keyframe_total_ms: list = field(default_factory=list)
     hint_coverage: list = field(default_factory=list)  # per predicted keyframe, 0..1
     source_poses: dict = field(default_factory=dict)   # `SourceCheck.status` -> sources (with a pose refiner)
+    map_scales: list = field(default_factory=list)     # factors applied by `scale_to_map` (with map_scale)
 
     def add_time(self, stage: str, ms: float) -> None:
         self.timings_ms.setdefault(stage, []).append(ms)
@@ -88,6 +99,10 @@ class PipelineStats:
             out["hint_coverage_mean"] = float(np.mean(self.hint_coverage))
         if self.source_poses:
             out["source_poses"] = dict(sorted(self.source_poses.items()))
+        if self.map_scales:
+            f = np.asarray(self.map_scales)
+            out["map_scale"] = {"scaled": len(f), "median": float(np.median(f)), "min": float(f.min()),
+                                "max": float(f.max())}
         return out
 
 
@@ -119,7 +134,7 @@ class DepthPipeline:
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
                  keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
                  stored_markers: Optional[dict] = None, landmarks=None, landmarks_alongside: bool = True,
-                 revise_in_line: bool = False, pose_refiner=None):
+                 revise_in_line: bool = False, pose_refiner=None, map_scale: Optional[MapScaleConfig] = None):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -164,6 +179,7 @@ class DepthPipeline:
         self.landmarks_alongside = landmarks_alongside
         self._landmark_jobs: deque = deque()    # Futures, in the order submitted (and run: one worker)
         self.pose_refiner = pose_refiner        # optional `source_poses.SourcePoseRefiner` (stage "source_poses")
+        self.map_scale = map_scale              # optional `map_scale.MapScaleConfig` (stage "map_scale")
 
     @property
     def revisions_due(self) -> int:
@@ -299,15 +315,29 @@ class DepthPipeline:
         t0 = time.perf_counter()
         depth = self.model.predict(prep, feats, src_feats, T, src_poses, hint_d, hint_c)
         t["predict"] = (time.perf_counter() - t0) * 1000
+        factor = None
+        if self.map_scale is not None and hint_d is not None:
+            t0 = time.perf_counter()
+            depth, factor = scale_to_map(depth, hint_d, self.map_scale)
+            t["map_scale"] = (time.perf_counter() - t0) * 1000
+            if factor is not None:
+                self.stats.map_scales.append(factor)
         cov = float(np.count_nonzero(hint_d) / hint_d.size) if hint_d is not None else 0.0
-        return Keyframe(frame_id, depth, K_out, T, cov, t)
+        return Keyframe(frame_id, depth, K_out, T, cov, t, factor)
+
+    def _to_fuse(self, kf: Keyframe) -> np.ndarray:
+        """The depth a keyframe adds to the map. The session's own map takes the model's own
+        prediction: fused scaled, each keyframe is pulled to the map, which then locks to its
+        first keyframes' scale (ICL-NUIM, README "Scale to the map"). A stored map (a revisit's,
+        which decays where an observation disagrees) takes the scaled one, which agrees with it."""
+        return kf.depth_hw if self.decay < 1.0 else kf.model_depth_hw
 
     def _fuse(self, kf: Keyframe, t: dict, redo=None) -> None:
         if self.map_T_session is None:
             self._align(kf, t, redo)
             return
         t0 = time.perf_counter()
-        self.tsdf.integrate(kf.depth_hw, kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
+        self.tsdf.integrate(self._to_fuse(kf), kf.K_33, self.map_T_session @ kf.world_T_cam, conflict_decay=self.decay)
         t["fusion"] = (time.perf_counter() - t0) * 1000
 
     def _shared_features(self, item: _Source):
@@ -407,7 +437,7 @@ class DepthPipeline:
             if accepted and redo is not None and self.mode != "no-hint":
                 self._to_revise.append((k, redo))
             else:
-                self.tsdf.integrate(k.depth_hw, k.K_33, self.map_T_session @ k.world_T_cam,
+                self.tsdf.integrate(self._to_fuse(k), k.K_33, self.map_T_session @ k.world_T_cam,
                                     conflict_decay=self.decay)
         self.pending.clear()
         while self.revise_in_line and self._to_revise:
@@ -421,7 +451,7 @@ class DepthPipeline:
         t0 = time.perf_counter()
         k, (prep, feats, src_feats, src_poses) = self._to_revise.pop(0)
         k = self._predict(k.frame_id, prep, feats, k.world_T_cam, src_feats, src_poses, hint=True, min_conf=0.0, t={})
-        self.tsdf.integrate(k.depth_hw, k.K_33, self.map_T_session @ k.world_T_cam, conflict_decay=self.decay)
+        self.tsdf.integrate(self._to_fuse(k), k.K_33, self.map_T_session @ k.world_T_cam, conflict_decay=self.decay)
         self.revised.append(k)
         self.repredicted += 1
         self.stats.add_time("revise", (time.perf_counter() - t0) * 1000)
@@ -445,14 +475,16 @@ class DepthPipeline:
 
 
 def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Callable[[str], None]] = None,
-                hint_band_px: int = 0, pose_refiner=None) -> tuple[list[Keyframe], "DepthPipeline", "DepthPipeline"]:
+                hint_band_px: int = 0, pose_refiner=None, map_scale: Optional[MapScaleConfig] = None
+                ) -> tuple[list[Keyframe], "DepthPipeline", "DepthPipeline"]:
     """Offline two-pass mode. Pass 1: the no-hint pipeline over all frames, building a TSDF.
     Pass 2: every keyframe again, with the pass-1 TSDF as the hint (no confidence threshold:
     the whole sequence is fused) and its sources chosen among all other keyframes, past and
     future; prepared images and encoder features come from pass 1. Pass-2 predictions are
     fused into a new TSDF (the run's map). Returns the pass-2 keyframes, the pass-1 pipeline
     (pass-1 timings, its TSDF) and the pass-2 pipeline (pass-2 timings, the run's TSDF).
-    With a `pose_refiner` both passes check their sources' poses, pass 2 against pass 1's depth."""
+    With a `pose_refiner` both passes check their sources' poses, pass 2 against pass 1's depth;
+    with `map_scale` pass 2 scales each prediction to the pass-1 TSDF's render."""
     p1 = DepthPipeline(model, "no-hint", keep_keyframes=True, hint_band_px=hint_band_px, pose_refiner=pose_refiner)
     for f in frames:
         p1.process(f)
@@ -461,7 +493,7 @@ def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Ca
     kfs = p1.kept
     out = []
     p2 = DepthPipeline(model, "incremental", hint_band_px=hint_band_px,   # its TSDF collects pass 2
-                       pose_refiner=pose_refiner)
+                       pose_refiner=pose_refiner, map_scale=map_scale)
     for i, k in enumerate(kfs):
         others = [j for j in range(len(kfs)) if j != i]
         if not others:

@@ -67,7 +67,8 @@ def room_datasets(model: DepthModel, seeds: Sequence[int], root, frames: int = R
 
 def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequence[str],
                    room_frames: int = ROOM_FRAMES, progress=None, log: Callable = print,
-                   hint_band_px: int = 0, refine_poses: Optional[str] = None) -> dict:
+                   hint_band_px: int = 0, refine_poses: Optional[str] = None,
+                   map_scale: bool = False) -> dict:
     """{"rooms": [{"seed", "path", "results" (as `evaluate_modes`)}], "modes", "summary": {mode:
     {"abs_rel" (mean over rooms), "change_pct" (mean over rooms of the change against no hint,
     when no-hint was run), "better" (rooms where it beat no hint)}}}."""
@@ -77,7 +78,7 @@ def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequenc
     for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log)):
         rooms.append({"seed": seed, "path": str(path),
                       "results": evaluate_modes(open_sequence(path), model, modes, progress=progress,
-                                                hint_band_px=hint_band_px, refine_poses=refine_poses)})
+                                                hint_band_px=hint_band_px, refine_poses=refine_poses, map_scale=map_scale)})
     summary = {}
     for i, mode in enumerate(modes):
         rel = np.array([r["results"][i]["mean"]["abs_rel"] for r in rooms])
@@ -89,7 +90,7 @@ def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequenc
             s["better"] = int(np.sum(rel < base))
         summary[mode] = s
     return {"model": model.model_id, "modes": list(modes), "room_frames": room_frames, "rooms": rooms,
-            "hint_band_px": hint_band_px, "refine_poses": refine_poses, "summary": summary}
+            "hint_band_px": hint_band_px, "refine_poses": refine_poses, "map_scale": map_scale, "summary": summary}
 
 
 def format_rooms_modes_table(res: dict) -> str:

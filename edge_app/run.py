@@ -20,6 +20,7 @@ from .depth_io import write_depth_png
 from .depth_model import DepthModel
 from .map_file import utc_now
 from .map_store import MapStore
+from .map_scale import MapScaleConfig
 from .pipeline import MODES, STAGES, DepthPipeline, run_offline
 from .tsdf_map import TsdfMap
 
@@ -84,7 +85,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
                 hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None,
                 landmarks: bool = True, align_in_line: bool = False, revise_in_line: bool = False,
-                refine_poses: Optional[str] = None) -> dict:
+                refine_poses: Optional[str] = None, map_scale: bool = False) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
@@ -111,6 +112,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     `refine_poses` ("pnp" or "epipolar", None = off): check each source's pose relative to the
     keyframe against the images and refine it that way where they disagree
     (`edge_app.source_poses`; stage "source_poses").
+    `map_scale`: multiply each hinted prediction by its median ratio to the hint before it is
+    written or fused (`edge_app.map_scale`, not in the paper; stage "map_scale").
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
@@ -163,13 +166,14 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     if refine_poses:
         from .source_poses import SourcePoseConfig, SourcePoseRefiner
         refiner = SourcePoseRefiner(SourcePoseConfig(method=refine_poses))
+    scaler = MapScaleConfig() if map_scale else None
     t_start = time.perf_counter()
     src = timed(frames)
     if progress is not None:
         src = progress(src, total=len(frames) if hasattr(frames, "__len__") else None, desc=mode)
     if mode == "offline":
         kfs, p1, pipe = run_offline(src, model, on_pass=lambda s: log(f"offline: {s}"), hint_band_px=hint_band_px,
-                                   pose_refiner=refiner)
+                                   pose_refiner=refiner, map_scale=scaler)
         for kf in kfs:
             outputs.add(kf)
             if on_keyframe is not None:
@@ -210,7 +214,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
         pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
                              stored_markers=stored_markers if relocalise else None, landmarks=builder,
                              landmarks_alongside=not align_in_line, revise_in_line=revise_in_line,
-                             pose_refiner=refiner)
+                             pose_refiner=refiner, map_scale=scaler)
         reloc_wall_s = None
 
         def drain(at_end: bool = False) -> None:
