@@ -175,7 +175,7 @@ def _feed(pipe, frames, realtime: bool, bar) -> list[float]:
 
 def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=None, threads: int = 2,
                    progress: bool = True, landmarks: bool = True, realtime: bool = False,
-                   refine_poses: Optional[str] = None) -> dict:
+                   refine_poses: Optional[str] = None, map_scale: bool = False) -> dict:
     """Incremental mode over the whole sequence `repeats` times per model variant (edge int8,
     edge fp32, and a paper-size model folder when given), frames decoded once beforehand;
     with the landmark stage as `run` has it, in the background after each keyframe's depth, and
@@ -189,9 +189,11 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     the landmarks, happens while a live pipeline would be waiting for frames; the frames'
     largest lag is reported too. `refine_poses` ("pnp" or "epipolar"): edge int8 once more with
     the source poses checked and refined that way (`edge_app.source_poses`), and its ratio to
-    edge int8."""
+    edge int8; `map_scale`: edge int8 once more with the hinted predictions scaled to the map
+    (`edge_app.map_scale`), and its ratio."""
     from tqdm import tqdm
     from .depth_model import DepthModel
+    from .map_scale import MapScaleConfig
     from .pipeline import DepthPipeline
     from .source_poses import SourcePoseConfig, SourcePoseRefiner
     from .visual_reloc import LandmarkBuilder
@@ -200,15 +202,20 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
         t0 = time.perf_counter()
         frames.append(seq.read(i))
         t_dec.append(time.perf_counter() - t0)
-    # name, folder, precision, landmarks in the background, onnxruntime threads spinning, source poses
-    variants = [("edge-int8", model_dir, "int8", True, False, None), ("edge-fp32", model_dir, "fp32", True, False, None),
-                ("edge-int8-spinning", model_dir, "int8", True, True, None)]
+    # name, folder, precision, landmarks in the background, onnxruntime threads spinning,
+    # the pipeline's other arguments (a fresh set per run: a pose refiner keeps a history)
+    plain = lambda: {}
+    variants = [("edge-int8", model_dir, "int8", True, False, plain), ("edge-fp32", model_dir, "fp32", True, False, plain),
+                ("edge-int8-spinning", model_dir, "int8", True, True, plain)]
     if landmarks:
-        variants.append(("edge-int8-lm-after", model_dir, "int8", False, False, None))
+        variants.append(("edge-int8-lm-after", model_dir, "int8", False, False, plain))
     if refine_poses is not None:
-        variants.append((f"edge-int8-poses-{refine_poses}", model_dir, "int8", True, False, refine_poses))
+        variants.append((f"edge-int8-poses-{refine_poses}", model_dir, "int8", True, False,
+                         lambda: {"pose_refiner": SourcePoseRefiner(SourcePoseConfig(method=refine_poses))}))
+    if map_scale:
+        variants.append(("edge-int8-map-scale", model_dir, "int8", True, False, lambda: {"map_scale": MapScaleConfig()}))
     if paper_dir is not None:
-        variants.append(("paper-fp32", paper_dir, "fp32", True, False, None))
+        variants.append(("paper-fp32", paper_dir, "fp32", True, False, plain))
     if realtime:
         ts = np.array([f.timestamp_s for f in frames])
         if len(frames) < 2 or not np.all(np.isfinite(ts)) or np.any(np.diff(ts) < 0):
@@ -220,12 +227,11 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     runs: dict = {name: [] for name, *_ in variants}
     lags: dict = {name: [] for name, *_ in variants}
     for r in range(repeats):
-        for name, _, _, alongside, _, method in variants:
+        for name, _, _, alongside, _, extra in variants:
             if name == "paper-fp32" and r:
                 continue                                    # one run: it is 15x slower
             pipe = DepthPipeline(models[name], "incremental", landmarks=LandmarkBuilder() if landmarks else None,
-                                 landmarks_alongside=alongside,
-                                 pose_refiner=SourcePoseRefiner(SourcePoseConfig(method=method)) if method else None)
+                                 landmarks_alongside=alongside, **extra())
             with tqdm(total=len(frames), desc=f"{name} run {r + 1}", unit="frame", disable=not progress) as bar:
                 lags[name] += _feed(pipe, frames, realtime, bar)
             runs[name].append(pipe.stats.summary())
@@ -248,6 +254,9 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
     if refine_poses is not None:
         out["poses_refined_over_given"] = round(v[f"edge-int8-poses-{refine_poses}"]["per_keyframe_ms"]
                                                 / v["edge-int8"]["per_keyframe_ms"], 3)
+    if map_scale:
+        out["map_scale_over_plain"] = round(v["edge-int8-map-scale"]["per_keyframe_ms"]
+                                            / v["edge-int8"]["per_keyframe_ms"], 3)
     if "paper-fp32" in v:
         out["edge_int8_over_paper_fp32"] = round(v["edge-int8"]["per_keyframe_ms"] / v["paper-fp32"]["per_keyframe_ms"], 4)
     return out
@@ -256,7 +265,7 @@ def bench_pipeline(seq: SequenceReader, model_dir, repeats: int = 3, paper_dir=N
 def format_bench_pipeline(r: dict) -> str:
     names = list(r["variants"])
     w = max(13, max(len(n) for n in names) + 2)
-    stages = ["keyframe", "source_poses", "encoder", "hint_render", "predict", "fusion", "landmarks"]
+    stages = ["keyframe", "source_poses", "encoder", "hint_render", "predict", "map_scale", "fusion", "landmarks"]
     head = f"{'stage (median ms)':20s}" + "".join(f"{n:>{w}s}" for n in names)
     lines = [f"pipeline benchmark: incremental mode on {r['dataset']} ({r['frames']} frames "
              f"{'at their own rate' if r.get('realtime') else 'back to back'}, "
@@ -273,6 +282,8 @@ def format_bench_pipeline(r: dict) -> str:
                      f"{r['landmarks_background_over_inline']:.2f}")
     if "poses_refined_over_given" in r:
         lines.append(f"source poses refined / as given (edge int8): {r['poses_refined_over_given']:.2f}")
+    if "map_scale_over_plain" in r:
+        lines.append(f"scaled to the map / not (edge int8): {r['map_scale_over_plain']:.2f}")
     lines.append(f"onnxruntime threads not spinning / spinning (edge int8): {r['int8_over_int8_spinning']:.2f}")
     lines.append(f"int8 / fp32 per keyframe: {r['int8_over_fp32']:.2f}" +
                  (f"; edge int8 / paper-size fp32: {r['edge_int8_over_paper_fp32']:.3f}"

@@ -479,7 +479,7 @@ def cmd_bench_pipeline(args) -> int:
     from .datasets import open_sequence
     r = bench_pipeline(open_sequence(args.dataset), args.model, repeats=args.repeats, paper_dir=args.paper_model,
                        threads=args.threads, progress=not args.quiet, landmarks=not args.no_landmarks,
-                       realtime=args.realtime, refine_poses=args.refine_poses)
+                       realtime=args.realtime, refine_poses=args.refine_poses, map_scale=args.map_scale)
     return _report(format_bench_pipeline(r), r, args.json)
 
 
@@ -709,6 +709,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hand frames over at the sequence's own rate, as a live camera does (default: back to back)")
     p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help="also edge int8 with the source poses checked and refined (see run --refine-poses)")
+    p.add_argument("--map-scale", action="store_true",
+                   help="also edge int8 with the hinted predictions scaled to the map (see run --map-scale)")
     p.add_argument("--json", default=None)
 
     p = add(sub, "devices", cmd_devices, "list attached OAK devices and the firmware_cfg configuration each would use")
