@@ -173,15 +173,3 @@ def test_eval_model_map_scale_reports_the_factors(room, tmp_path, capsys):
                  "--record", "x"]) != 0
     assert "--map-scale out" in capsys.readouterr().err
 
-
-def test_bench_pipeline_times_the_map_scale_stage_against_edge_int8(room, tmp_path):
-    """`bench pipeline --map-scale` adds edge int8 with the scaling as a variant, with its ratio."""
-    import json
-    from edge_app.cli import main
-    out = tmp_path / "b.json"
-    assert main(["bench", "pipeline", "-q", "--dataset", str(room.path), "--repeats", "1", "--no-landmarks",
-                 "--map-scale", "--json", str(out)]) == 0
-    r = json.loads(out.read_text())
-    v = r["variants"]["edge-int8-map-scale"]
-    assert v["stages_ms"]["map_scale"] > 0 and "map_scale" not in r["variants"]["edge-int8"]["stages_ms"]
-    assert r["map_scale_over_plain"] == round(v["per_keyframe_ms"] / r["variants"]["edge-int8"]["per_keyframe_ms"], 3)

@@ -185,16 +185,20 @@ def test_eval_model_refine_poses_reports_what_it_did(room, tmp_path, capsys):
     assert "leave --hint-band, --refine-poses and --map-scale out" in capsys.readouterr().err
 
 
-def test_bench_pipeline_times_the_source_pose_stage_against_edge_int8(room, tmp_path):
-    """`bench pipeline --refine-poses M` adds edge int8 with the check as a variant, with its ratio."""
+def test_bench_pipeline_times_the_optional_stages_against_edge_int8(room, tmp_path):
+    """`bench pipeline --refine-poses M --map-scale` adds edge int8 with the source-pose check and
+    edge int8 scaled to the map as variants, each with its stage and its ratio to edge int8."""
     from edge_app.cli import main
     out = tmp_path / "b.json"
     assert main(["bench", "pipeline", "-q", "--dataset", str(room.path), "--repeats", "1", "--no-landmarks",
-                 "--refine-poses", "epipolar", "--json", str(out)]) == 0
+                 "--refine-poses", "epipolar", "--map-scale", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
-    v = r["variants"]["edge-int8-poses-epipolar"]
-    assert v["stages_ms"]["source_poses"] > 0 and "source_poses" not in r["variants"]["edge-int8"]["stages_ms"]
-    assert r["poses_refined_over_given"] == round(v["per_keyframe_ms"] / r["variants"]["edge-int8"]["per_keyframe_ms"], 3)
+    base = r["variants"]["edge-int8"]
+    for name, stage, ratio in (("edge-int8-poses-epipolar", "source_poses", "poses_refined_over_given"),
+                               ("edge-int8-map-scale", "map_scale", "map_scale_over_plain")):
+        v = r["variants"][name]
+        assert v["stages_ms"][stage] > 0 and stage not in base["stages_ms"], name
+        assert r[ratio] == round(v["per_keyframe_ms"] / base["per_keyframe_ms"], 3), name
 
 
 @pytest.mark.parametrize("n_features", [1500, 1000])
