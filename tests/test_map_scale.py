@@ -173,3 +173,31 @@ def test_eval_model_map_scale_reports_the_factors(room, tmp_path, capsys):
                  "--record", "x"]) != 0
     assert "--map-scale out" in capsys.readouterr().err
 
+
+
+def test_run_map_scale_writes_the_scaled_depth(room, tmp_path):
+    """`run --map-scale` (offline: pass 2 hints from pass 1's map, which the option leaves alone,
+    so the model predicts the same): each written depth map is the one without the option times
+    one factor, within the factors timings.json reports, and the median of them is its median."""
+    import json
+    from edge_app.cli import main
+    from edge_app.depth_io import read_depth_png
+    outs = {}
+    for flag in ([], ["--map-scale"]):
+        o = tmp_path / ("scaled" if flag else "plain")
+        assert main(["run", "-q", "--source", f"replay:{room.path}", "--mode", "offline", "--location", "r",
+                     "--maps", str(tmp_path / "maps"), "--out", str(o), "--frames", "24", *flag]) == 0
+        outs[bool(flag)] = o
+    s = json.loads((outs[True] / "timings.json").read_text())["map_scale"]
+    assert "map_scale" not in json.loads((outs[False] / "timings.json").read_text())
+    names = sorted(p.name for p in (outs[False] / "depth").glob("*.png"))
+    assert names == sorted(p.name for p in (outs[True] / "depth").glob("*.png")) and s["scaled"] == len(names)
+    ratios = []
+    for n in names:
+        a, b = (read_depth_png(outs[on] / "depth" / n) for on in (False, True))
+        ok = (a > 0.5) & (b > 0)
+        r = b[ok] / a[ok]
+        assert np.percentile(r, 99) - np.percentile(r, 1) < 0.005, n          # one factor per image (mm steps)
+        ratios.append(np.median(r))
+    assert s["min"] - 0.002 <= min(ratios) and max(ratios) <= s["max"] + 0.002
+    assert np.median(ratios) == pytest.approx(s["median"], abs=0.002)
