@@ -14,7 +14,8 @@ from .progress import frame_bar  # noqa: E402  (tqdm only; after the environment
 
 REFINE_POSES_METHODS = ("pnp", "epipolar")      # edge_app.source_poses.METHODS (not imported: cv2)
 MAP_SCALE_HELP = ("multiply each hinted prediction by its median ratio to the hint, so that a keyframe whose "
-                  "source poses put it at the wrong scale does not enter the map so (edge_app.map_scale; not in the "
+                  "source poses put it at the wrong scale comes out at the map's (the session's own map keeps the "
+                  "model's own depth, a revisit's stored map takes the scaled one; edge_app.map_scale; not in the "
                   "paper, off by default)")
 REFINE_POSES_HELP = ("check each source's pose relative to the keyframe against the images (ORB, epipolar) and, "
                      "where they disagree, refine it: pnp (the default) against the source's own predicted depth, "

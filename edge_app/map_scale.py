@@ -13,9 +13,10 @@ The session's own map takes the prediction unscaled (`pipeline.DepthPipeline._to
 scaled, each prediction is pulled to the map, which then locks to its first keyframes' scale (on
 ICL-NUIM, 0.95 against the model's own 0.96-1.01 later: incremental Abs Rel .0823 -> .0927). A
 revisit's stored map takes it scaled: unscaled, it would disagree with the map and wear it away.
+So does offline pass 2's map, which gives no hints.
 
-Not in the paper, so off by default: `edge-app run --map-scale` (and `eval model --map-scale`)
-turns it on. It needs no ground truth and runs in well under a millisecond at 128x96.
+Not in the paper, so off by default: `edge-app run --map-scale` (and `eval model`, `bench
+pipeline`) turns it on. It needs no ground truth and runs in well under a millisecond at 128x96.
 """
 from __future__ import annotations
 

@@ -3,8 +3,8 @@
 source -> `KeyframeBuffer` -> [`SourcePoseRefiner`] -> `TsdfMap.render` (hint) -> `DepthModel` ->
 [`scale_to_map`] -> `TsdfMap.integrate`. This is the only module that knows all of them. With a
 `map_scale` config (`edge_app.map_scale`, off by default, not in the paper) a hinted prediction
-is multiplied by its median ratio to the hint before it is used (the session's own map takes it
-unscaled, a revisit's stored map scaled: `DepthPipeline._to_fuse`). With a `pose_refiner`
+is multiplied by its median ratio to the hint before it is used (the session's own map that gives
+its hints takes it unscaled, other maps scaled: `DepthPipeline._to_fuse`). With a `pose_refiner`
 (`edge_app.source_poses`), each source's pose relative to the keyframe is checked against the
 images and, where they disagree, refined (PnP against the source's own predicted depth, or
 epipolar) before the model sees it; the keyframes' own poses stay as given. Modes (DESIGN.md §3):
@@ -180,6 +180,7 @@ class DepthPipeline:
         self._landmark_jobs: deque = deque()    # Futures, in the order submitted (and run: one worker)
         self.pose_refiner = pose_refiner        # optional `source_poses.SourcePoseRefiner` (stage "source_poses")
         self.map_scale = map_scale              # optional `map_scale.MapScaleConfig` (stage "map_scale")
+        self.hints_from_elsewhere = False       # True: the hints come from another map (offline pass 2)
 
     @property
     def revisions_due(self) -> int:
@@ -326,11 +327,12 @@ class DepthPipeline:
         return Keyframe(frame_id, depth, K_out, T, cov, t, factor)
 
     def _to_fuse(self, kf: Keyframe) -> np.ndarray:
-        """The depth a keyframe adds to the map. The session's own map takes the model's own
-        prediction: fused scaled, each keyframe is pulled to the map, which then locks to its
-        first keyframes' scale (ICL-NUIM, README "Scale to the map"). A stored map (a revisit's,
-        which decays where an observation disagrees) takes the scaled one, which agrees with it."""
-        return kf.depth_hw if self.decay < 1.0 else kf.model_depth_hw
+        """The depth a keyframe adds to the map. A map that gives this session's hints and is its
+        own takes the model's own prediction: fused scaled, each keyframe is pulled to the map,
+        which then locks to its first keyframes' scale (ICL-NUIM, README "Scale to the map"). A
+        stored map (a revisit's, which decays where an observation disagrees) takes the scaled
+        one, which agrees with it; so does a map that gives no hints (offline pass 2's)."""
+        return kf.depth_hw if self.decay < 1.0 or self.hints_from_elsewhere else kf.model_depth_hw
 
     def _fuse(self, kf: Keyframe, t: dict, redo=None) -> None:
         if self.map_T_session is None:
@@ -484,7 +486,7 @@ def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Ca
     fused into a new TSDF (the run's map). Returns the pass-2 keyframes, the pass-1 pipeline
     (pass-1 timings, its TSDF) and the pass-2 pipeline (pass-2 timings, the run's TSDF).
     With a `pose_refiner` both passes check their sources' poses, pass 2 against pass 1's depth;
-    with `map_scale` pass 2 scales each prediction to the pass-1 TSDF's render."""
+    with `map_scale` pass 2 scales each prediction to the pass-1 TSDF's render (and fuses it so)."""
     p1 = DepthPipeline(model, "no-hint", keep_keyframes=True, hint_band_px=hint_band_px, pose_refiner=pose_refiner)
     for f in frames:
         p1.process(f)
@@ -494,6 +496,7 @@ def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Ca
     out = []
     p2 = DepthPipeline(model, "incremental", hint_band_px=hint_band_px,   # its TSDF collects pass 2
                        pose_refiner=pose_refiner, map_scale=map_scale)
+    p2.hints_from_elsewhere = True
     for i, k in enumerate(kfs):
         others = [j for j in range(len(kfs)) if j != i]
         if not others:

@@ -201,3 +201,19 @@ def test_run_map_scale_writes_the_scaled_depth(room, tmp_path):
         ratios.append(np.median(r))
     assert s["min"] - 0.002 <= min(ratios) and max(ratios) <= s["max"] + 0.002
     assert np.median(ratios) == pytest.approx(s["median"], abs=0.002)
+
+
+def test_the_offline_map_holds_the_scaled_depth(room, model):
+    """Offline pass 2 hints from pass 1's map, so its own map (the run's, the one stored) takes
+    the scaled depth it outputs: the same map as fusing the returned keyframes afresh."""
+    from edge_app.pipeline import run_offline
+    frames = [room.read(i) for i in range(24)]
+    kfs, _, p2 = run_offline(frames, model, map_scale=MapScaleConfig())
+    assert kfs and all(k.map_scale is not None for k in kfs)
+    again = TsdfMap()
+    for k in kfs:
+        again.integrate(k.depth_hw, k.K_33, k.world_T_cam)
+    k = kfs[-1]
+    a, b = (m.render(k.K_33, k.world_T_cam, k.depth_hw.shape[::-1])[0] for m in (p2.tsdf, again))
+    assert np.count_nonzero(a) > 0.3 * a.size
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
