@@ -2,18 +2,19 @@
 
 A multi-view prediction takes its scale from the source poses: where they disagree with the
 images (on the 7-Scenes dev frames 4 of 15 keyframes, whose predictions come out 1.10-1.44x too
-far while their shape is as good as the others': Abs Rel .098-.168 after a per-frame median
+far while their shape is as good as the others': Abs Rel .094-.168 after a per-frame median
 scale), the whole depth map is off by one factor. The hint is a render of the TSDF fused from many
 earlier predictions, so its scale is an average over many keyframes' poses. `scale_to_map`
 multiplies the prediction by the median of hint / prediction over the pixels that have a hint, so
 one keyframe's bad baseline does not reach its output. The Hint MLP could learn this, but the
 shipped one barely reads a hint's depth (README, "Does the model read its hints?").
 
-The session's own map takes the prediction unscaled (`pipeline.DepthPipeline._to_fuse`): fused
-scaled, each prediction is pulled to the map, which then locks to its first keyframes' scale (on
-ICL-NUIM, 0.95 against the model's own 0.96-1.01 later: incremental Abs Rel .0823 -> .0927). A
-revisit's stored map takes it scaled: unscaled, it would disagree with the map and wear it away.
-So does offline pass 2's map, which gives no hints.
+The map the session builds and hints from takes the prediction unscaled
+(`pipeline.DepthPipeline._to_fuse`): fused scaled, each prediction is pulled to the map, which
+then locks to its first keyframes' scale (ICL-NUIM: the map at 0.93-0.96x the truth against the
+model's own 0.95-1.01, incremental Abs Rel .0823 -> .0927). A revisit's stored map takes it
+scaled: unscaled, it would disagree with the map and wear it away. So does offline pass 2's map,
+which gives no hints.
 
 Not in the paper, so off by default: `edge-app run --map-scale` (and `eval model`, `bench
 pipeline`) turns it on. It needs no ground truth and runs in well under a millisecond at 128x96.
