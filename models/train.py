@@ -16,6 +16,13 @@ the network is frozen (eval mode), and a keep term holds the Hint MLP's output o
 (|hint - plane| = -1) at its starting weights, so the no-hint depth stays that of the starting
 network while the network learns to read hints.
 
+`--keep-no-hint W` (with `--train-only all`) fine-tunes the whole network while its samples without
+a hint learn from the network the fine-tune started from instead of the ground truth (W times the
+squared difference of the finest log depth): the no-hint depth is held there while the hinted
+samples teach every layer, not only the Hint MLP, to read a hint. Why: a Hint MLP trained alone
+over frozen features read truth hints with a near bias and a restart of the whole network on the
+rooms drifted its 7-Scenes depth (README "Hint-MLP fine-tunes", "Restarts from the shipped model").
+
 `--ema DECAY` also keeps an exponential moving average of the weights (and BatchNorm statistics),
 scored at every validation beside the trained weights (`ema_*` records) and packaged with
 `models.package --weights ema`. The training itself is the same with or without it.
@@ -103,6 +110,26 @@ def forward(net: DoubleTake, b: dict):
     `TrainSet(pose_noise=)` made them (the losses keep the true ones)."""
     return net(b["cur_rgb"], b["src_rgb"], b["K"], b["world_T_cur"], b.get("world_T_src_in", b["world_T_src"]),
                b["hint_depth"], b["hint_conf"])
+
+
+def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float):
+    """`--keep-no-hint`: the ground-truth losses on the batch's hinted samples, plus `weight` times
+    the mean squared difference between the finest log depth and the teacher's on its samples
+    without a hint (the teacher sees the same augmented input)."""
+    none = torch.as_tensor(b["hint_kind"], device=outs[-1].device) == HINT_NONE
+    loss, parts = outs[-1].new_zeros(()), {}
+    if (~none).any():
+        hinted = [o[~none] for o in outs[::-1]]
+        loss, parts = total_loss(hinted, b["gt"][~none], b["K_out"][~none], b["world_T_cur"][~none],
+                                 b["src_gt"][~none], b["world_T_src"][~none])
+    keep = outs[-1].new_zeros(())
+    if none.any():
+        with torch.no_grad():
+            target = forward(teacher, {k: (v[none] if torch.is_tensor(v) and v.shape[:1] == none.shape else v)
+                                       for k, v in b.items()})[-1]
+        keep = ((outs[-1][none] - target) ** 2).mean()
+    parts["keep"] = float(keep.detach())
+    return loss + weight * keep, parts
 
 
 def depth_errors(pred, gt) -> dict:
@@ -263,6 +290,9 @@ def main(argv=None) -> int:
                          "follows the confidence (models.data.truth_hint); 0 = the paper's own-prediction hints only")
     ap.add_argument("--keep-weight", type=float, default=10.0,
                     help="--train-only hint-mlp: weight of the squared change of the Hint MLP's no-hint output")
+    ap.add_argument("--keep-no-hint", type=float, default=0.0, metavar="W",
+                    help="--train-only all: samples without a hint learn the starting network's log depth "
+                         "(weight W on the squared difference) instead of the ground truth; 0 = off (see above)")
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--ckpt-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
@@ -288,6 +318,10 @@ def main(argv=None) -> int:
                        lambda r, t: math.isfinite(r) and math.isfinite(t) and r >= 0 and t >= 0)
     if not 0.0 <= a.truth_hints <= 1.0:
         raise SystemExit(f"--truth-hints: a share in [0, 1], got {a.truth_hints}")
+    if a.keep_no_hint < 0 or not math.isfinite(a.keep_no_hint):
+        raise SystemExit(f"--keep-no-hint: a weight >= 0, got {a.keep_no_hint}")
+    if a.keep_no_hint and a.train_only != "all":
+        raise SystemExit("--keep-no-hint is for --train-only all (the Hint MLP fine-tune has --keep-weight)")
     if not 0.0 <= a.ema < 1.0:
         raise SystemExit(f"--ema: a decay in [0, 1) (0 = off), got {a.ema}")
 
@@ -350,6 +384,23 @@ def main(argv=None) -> int:
         keep_anchor.requires_grad_(False)
         hint_io = {}
         net.hint_mlp.register_forward_hook(lambda m, inp, out: hint_io.update(x=inp[0], y=out))
+    teacher = None
+    if a.keep_no_hint:
+        # the network as it was when this mode started, kept beside the run: the no-hint target
+        if "keep_from" not in state:
+            # a new objective: the momentum of the last one would go on pulling towards the ground truth
+            opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=a.lr, weight_decay=1e-4)
+            state.update(keep_from=state["step"], warm_from=state["step"], warmup=a.warmup)
+            log(f"--keep-no-hint from step {state['step']}: fresh optimiser, {a.warmup}-step warm-up")
+        tp = a.out / f"keep_teacher_step{state['keep_from']}.pt"
+        if not tp.is_file():
+            save_ckpt(tp, {"net": net.state_dict()})
+        teacher = DoubleTake(cfg).to(dev)
+        teacher.load_state_dict(torch.load(tp, map_location=dev, weights_only=False)["net"])
+        teacher.eval().requires_grad_(False)
+        log(f"--keep-no-hint {a.keep_no_hint}: no-hint samples learn the step-{state['keep_from']} network ({tp.name})")
+    elif "keep_from" in state:
+        log(f"--keep-no-hint off: no longer holding the step-{state.pop('keep_from')} network's no-hint depth")
 
     def train_mode():
         """Frozen parts stay in eval mode (their norms use the running statistics). Why
@@ -486,7 +537,11 @@ def main(argv=None) -> int:
                 continue
             b = _batch_to(b, dev)
             outs = forward(net, b)
-            loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"], b["world_T_src"])
+            if teacher is None:
+                loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"],
+                                         b["world_T_src"])
+            else:
+                loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint)
             if hint_only:
                 x = hint_io["x"]
                 none = (x[:, 1:2] < 0).to(x.dtype)               # |hint - plane| is -1 where there is no hint

@@ -315,6 +315,66 @@ def test_hint_mlp_fine_tune_moves_only_the_hint_mlp(synth_root, tmp_path):
         main(["--data", str(synth_root), "--out", str(tmp_path / "fresh"), "--steps", "1", "--train-only", "hint-mlp"])
 
 
+def test_held_no_hint_loss_takes_the_teacher_where_there_is_no_hint_and_the_truth_elsewhere(synth_root):
+    """`--keep-no-hint`: in a batch with one sample of each kind, the loss is the ground-truth loss
+    of the hinted sample alone plus the weight times the squared log-depth difference to the
+    teacher on the other."""
+    from models.losses import total_loss
+    from models.network import CONFIGS, DoubleTake
+    from models.train import forward, held_no_hint_loss
+    seq = load_sequence(synth_root / "scene_01000")
+    ts = TrainSet([seq], 4, augment=False)
+    b = torch.utils.data.default_collate([ts[0], ts[5]])
+    b["hint_kind"] = torch.tensor([HINT_NONE, HINT_FULL])
+    b["hint_depth"][1], b["hint_conf"][1] = b["gt"][1], 0.3        # any hint: only its kind matters here
+    torch.manual_seed(0)
+    net, teacher = DoubleTake(CONFIGS["edge"]).eval(), DoubleTake(CONFIGS["edge"]).eval()
+    outs = forward(net, b)
+    loss, parts = held_no_hint_loss(outs, b, teacher, 3.0)
+    one = {k: (v[1:] if torch.is_tensor(v) else v) for k, v in b.items()}
+    want_gt, want_parts = total_loss(forward(net, one)[::-1], one["gt"], one["K_out"], one["world_T_cur"],
+                                     one["src_gt"], one["world_T_src"])
+    with torch.no_grad():
+        want_keep = ((outs[-1][:1] - forward(teacher, {k: (v[:1] if torch.is_tensor(v) else v)
+                                                       for k, v in b.items()})[-1]) ** 2).mean()
+    assert want_keep > 1e-4                                     # two different networks
+    assert parts["keep"] == pytest.approx(float(want_keep), rel=1e-4)
+    assert float(loss.detach()) == pytest.approx(float(want_gt) + 3.0 * float(want_keep), rel=1e-4)
+    assert parts["log_l1"] == pytest.approx(want_parts["log_l1"], rel=1e-4)
+
+
+def test_keep_no_hint_starts_at_its_teacher_and_trains_every_layer_on_hinted_samples(synth_root, tmp_path):
+    """`--keep-no-hint` keeps the network it starts from as the no-hint target (a file beside the
+    run) with a fresh optimiser. Before the hint stage every sample is without a hint, and with
+    frozen norms the student starts exactly at its teacher (keep term 0); once hints come, the
+    hinted samples' ground-truth losses train the whole network."""
+    from models.train import main
+    out = tmp_path / "run"
+    base = ["--data", str(synth_root), "--out", str(out), "--batch", "2", "--val-every", "100",
+            "--val-samples", "2", "--log-every", "1", "--threads", "2", "--freeze-norms", "--lr", "1e-3",
+            "--warmup", "1"]
+    assert main(base + ["--steps", "2"]) == 0
+    assert main(base + ["--steps", "3", "--keep-no-hint", "10"]) == 0
+    held = torch.load(out / "last.pt", weights_only=False)
+    assert held["state"]["keep_from"] == 2 and held["state"]["warm_from"] == 2
+    teacher = torch.load(out / "keep_teacher_step2.pt", weights_only=False)["net"]
+    log = (out / "train.log").read_text()
+    assert "--keep-no-hint from step 2: fresh optimiser" in log and "step 3/3 epoch 0 | keep 0.0000 total 0.0000" in log
+    assert main(base + ["--steps", "5", "--keep-no-hint", "10", "--hint-from", "3", "--hint-mix", "0,1,1"]) == 0
+    hinted = torch.load(out / "last.pt", weights_only=False)["net"]
+    moved = {k.split(".")[0] for k in hinted if hinted[k].is_floating_point() and "running_" not in k
+             and not torch.allclose(hinted[k], held["net"][k], rtol=0, atol=1e-6)}
+    assert {"matching", "image", "hint_mlp", "heads"} <= moved, moved
+    assert torch.load(out / "keep_teacher_step2.pt", weights_only=False)["net"]["heads.3.bias"].equal(
+        teacher["heads.3.bias"])                                   # the target stays the step-2 network
+    log = (out / "train.log").read_text()
+    assert "no-hint samples learn the step-2 network" in log and " log_l1 " in log.splitlines()[-2]
+    with pytest.raises(SystemExit, match="--keep-no-hint"):
+        main(base + ["--steps", "6", "--keep-no-hint", "-1"])
+    with pytest.raises(SystemExit, match="--keep-no-hint is for --train-only all"):
+        main(base + ["--steps", "6", "--keep-no-hint", "1", "--train-only", "hint-mlp"])
+
+
 def test_real_validation_scores_the_packaged_int8_model_and_the_manifest_says_so(synth_root, tmp_path):
     """`--real-val DATASET`: every validation also exports and quantises the network and scores
     it without hints through the runtime pipeline on that dataset (here a rendered room stands
