@@ -339,7 +339,7 @@ def test_held_no_hint_loss_takes_the_teacher_where_there_is_no_hint_and_the_trut
                                                        for k, v in b.items()})[-1]) ** 2).mean()
     assert want_keep > 1e-4                                     # two different networks
     assert parts["keep"] == pytest.approx(float(want_keep), rel=1e-4)
-    assert float(loss.detach()) == pytest.approx(float(want_gt) + 3.0 * float(want_keep), rel=1e-4)
+    assert float(loss.detach()) == pytest.approx(float(want_gt.detach()) + 3.0 * float(want_keep), rel=1e-4)
     assert parts["log_l1"] == pytest.approx(want_parts["log_l1"], rel=1e-4)
 
 
