@@ -54,7 +54,7 @@ def map_scale_factor(depth_hw: np.ndarray, hint_depth_hw: np.ndarray,
     with np.errstate(invalid="ignore"):
         both = (depth_hw > 0) & (hint_depth_hw > 0) & np.isfinite(depth_hw) & np.isfinite(hint_depth_hw)
     n = int(np.count_nonzero(both))
-    if n == 0 or n < cfg.min_coverage * both.size:
+    if n < cfg.min_coverage * both.size:          # min_coverage > 0: no pixel is too few
         return None
     log_ratio = np.log(hint_depth_hw[both].astype(np.float64)) - np.log(depth_hw[both].astype(np.float64))
     f = float(np.exp(np.median(log_ratio)))

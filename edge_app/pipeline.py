@@ -134,7 +134,8 @@ class DepthPipeline:
     def __init__(self, model: DepthModel, mode: str = "incremental", tsdf: Optional[TsdfMap] = None,
                  keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
                  stored_markers: Optional[dict] = None, landmarks=None, landmarks_alongside: bool = True,
-                 revise_in_line: bool = False, pose_refiner=None, map_scale: Optional[MapScaleConfig] = None):
+                 revise_in_line: bool = False, pose_refiner=None, map_scale: Optional[MapScaleConfig] = None,
+                 hints_from_elsewhere: bool = False):
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -180,7 +181,7 @@ class DepthPipeline:
         self._landmark_jobs: deque = deque()    # Futures, in the order submitted (and run: one worker)
         self.pose_refiner = pose_refiner        # optional `source_poses.SourcePoseRefiner` (stage "source_poses")
         self.map_scale = map_scale              # optional `map_scale.MapScaleConfig` (stage "map_scale")
-        self.hints_from_elsewhere = False       # True: the hints come from another map (offline pass 2)
+        self.hints_from_elsewhere = hints_from_elsewhere   # the hints come from another map (offline pass 2)
 
     @property
     def revisions_due(self) -> int:
@@ -495,8 +496,7 @@ def run_offline(frames: Iterable[Frame], model: DepthModel, on_pass: Optional[Ca
     kfs = p1.kept
     out = []
     p2 = DepthPipeline(model, "incremental", hint_band_px=hint_band_px,   # its TSDF collects pass 2
-                       pose_refiner=pose_refiner, map_scale=map_scale)
-    p2.hints_from_elsewhere = True
+                       pose_refiner=pose_refiner, map_scale=map_scale, hints_from_elsewhere=True)
     for i, k in enumerate(kfs):
         others = [j for j in range(len(kfs)) if j != i]
         if not others:
