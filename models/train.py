@@ -574,14 +574,16 @@ def main(argv=None) -> int:
             state["pos"] += a.batch
             state["samples_seen"] += a.batch
             n_rate += a.batch
-            for k, v in parts.items():
-                sum_parts[k] = sum_parts.get(k, 0.0) + v
-            sum_parts["total"] = sum_parts.get("total", 0.0) + float(loss.detach())
+            # (sum, steps) per part: with --keep-no-hint a batch without hinted samples has no
+            # ground-truth parts, and those must be averaged over the steps that had them
+            for k, v in {**parts, "total": float(loss.detach())}.items():
+                acc, n = sum_parts.get(k, (0.0, 0))
+                sum_parts[k] = (acc + v, n + 1)
             if state["step"] % a.log_every == 0:
                 dt = time.perf_counter() - t_rate
                 steps_s = n_rate / a.batch / dt
                 left = min(a.steps - state["step"], (a.hours * 3600 - (time.perf_counter() - t_start)) * steps_s)
-                avg = " ".join(f"{k} {v / max(1, n_rate // a.batch):.4f}" for k, v in sum_parts.items())
+                avg = " ".join(f"{k} {acc / n:.4f}" for k, (acc, n) in sum_parts.items())
                 log(f"step {state['step']}/{a.steps} epoch {state['epoch']} | {avg} | {steps_s:.2f} steps/s "
                     f"{n_rate / dt:.2f} samples/s | chunk ETA {left / max(steps_s, 1e-9) / 60:.0f} min")
                 t_rate, n_rate, sum_parts = time.perf_counter(), 0, {}
