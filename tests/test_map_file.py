@@ -484,7 +484,9 @@ def test_sigkill_during_saves_always_leaves_a_loadable_map(tmp_path):
             out = child.stdout.read()
             child.stdout.close()
             child.stdin.close()
-            done = [int(line.split()[1]) for line in out.splitlines() if line.startswith("done")]
+            # only whole lines: a kill can cut the writer's last line short (CI, 2026-12-24: "done" alone),
+            # and a save whose line was cut is allowed for below (tag == last_done + 1)
+            done = [int(line.split()[1]) for line in out.split("\n")[:-1] if line.startswith("done ")]
             saves_done += len(done)
             last_done = done[-1] if done else known
             if not (folder / CURRENT).exists():
