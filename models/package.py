@@ -32,6 +32,11 @@ from .data import RGB_MEAN, RGB_STD, TrainSet, load_sequence
 from .export import export
 from .network import CONFIGS, DoubleTake
 
+# int8 calibration: the first CALIB_SCENES training rooms (seed order), CALIB_SAMPLES predict feeds.
+# `models.train --real-val` calibrates the same way, so that its in-training int8 score is the
+# packaged model's (with 2 rooms and 16 samples it had differed by .007 on 7-Scenes, 2026-12-25).
+CALIB_SCENES, CALIB_SAMPLES = 6, 48
+
 IO_DOC = {
     "encoder": {"inputs": {"rgb": "normalised RGB (x/255 - mean)/std, NCHW, input size"},
                 "outputs": {"feats": "matching features at 1/4 of the input size"}},
@@ -160,7 +165,7 @@ def time_session(path: Path, feeds: dict, runs: int = 15, threads: int = 2) -> f
     return median_run_ms(ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"]), feeds, runs)
 
 
-def build_model_folder(net: DoubleTake, out: Path, calib_seqs: list, calib_samples: int = 48,
+def build_model_folder(net: DoubleTake, out: Path, calib_seqs: list, calib_samples: int = CALIB_SAMPLES,
                        training: dict | None = None, calib_info: dict | None = None) -> dict:
     """Export `net` (fp32 and int8) into `out` and write its manifest; returns the manifest."""
     import onnxruntime as ort
@@ -235,8 +240,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, type=Path, help="model folder to write")
     ap.add_argument("--weights", choices=("trained", "ema"), default="trained",
                     help="the run's trained weights, or their moving average (a run with `models.train --ema`)")
-    ap.add_argument("--calib-scenes", type=int, default=6, help="training scenes used for calibration")
-    ap.add_argument("--calib-samples", type=int, default=48)
+    ap.add_argument("--calib-scenes", type=int, default=CALIB_SCENES, help="training scenes used for calibration")
+    ap.add_argument("--calib-samples", type=int, default=CALIB_SAMPLES)
     a = ap.parse_args(argv)
 
     if a.untrained and a.weights != "trained":

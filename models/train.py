@@ -59,6 +59,7 @@ from .data import HINT_FULL, HINT_NONE, HINT_PARTIAL, TrainSet, load_sequence
 from .hint_response import layers_from_state_dict, summary as hint_mlp_summary
 from .losses import total_loss
 from .network import CONFIGS, DoubleTake
+from .package import CALIB_SCENES
 
 CKPT = "last.pt"
 
@@ -167,8 +168,9 @@ def validate(net: DoubleTake, val: TrainSet, dev, batch: int, kinds=(HINT_NONE, 
 
 def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=None, modes=("no-hint",)) -> dict:
     """{"real_<mode>": metrics} of the network as it would ship: exported and quantised like
-    `models.package` (int8 scored), run through the runtime pipeline (`edge-app eval model
-    --modes ...`) on a real dataset with ground truth, e.g. the 7-Scenes dev frames.
+    `models.package` (int8 scored; `calib_seqs` the run's first `CALIB_SCENES` training rooms,
+    `CALIB_SAMPLES` feeds, so the score is the packaged model's), run through the runtime pipeline
+    (`edge-app eval model --modes ...`) on a real dataset with ground truth, e.g. the 7-Scenes dev frames.
 
     Why: on 2026-12-17 synthetic validation improved (.089 -> .064) while 7-Scenes got much
     worse (.188 -> .273); a run has to see real data to know which checkpoint to keep. That is
@@ -179,9 +181,9 @@ def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=Non
     from edge_app.depth_model import DepthModel
     from edge_app.model_eval import evaluate_modes
 
-    from .package import build_model_folder
+    from .package import CALIB_SAMPLES, build_model_folder
     with tempfile.TemporaryDirectory() as tmp:
-        build_model_folder(copy.deepcopy(net).cpu(), Path(tmp), calib_seqs, calib_samples=16)
+        build_model_folder(copy.deepcopy(net).cpu(), Path(tmp), calib_seqs, calib_samples=CALIB_SAMPLES)
         res = evaluate_modes(open_sequence(dataset), DepthModel(tmp, "int8"), list(modes), frames=frames)
     keep = ("abs_rel", "abs_diff", "a25", "scale_pred_over_gt", "frames")
     return {f"real_{r['mode'].replace('-', '_')}": {k: r["mean"][k] for k in keep if k in r["mean"]} for r in res}
@@ -478,7 +480,8 @@ def main(argv=None) -> int:
         for prefix, n in [("", net)] + ([("ema_", ema.module)] if scored_ema else []):
             r = validate(n, val, dev, a.batch)           # leaves the network in the mode it found
             if a.real_val is not None:
-                r.update(real_validation(n, a.real_val, train_seqs[:2], a.real_val_frames, real_val_modes))
+                r.update(real_validation(n, a.real_val, train_seqs[:min(n_synth, CALIB_SCENES)], a.real_val_frames,
+                                         real_val_modes))
             res.update({prefix + k: v for k, v in r.items()})
         rec = {"step": state["step"], "samples_seen": state["samples_seen"], "time": time.time(),
                "hint_stage": state["hints"] is not None, "train_only": a.train_only, **res,

@@ -379,7 +379,8 @@ def test_real_validation_scores_the_packaged_int8_model_and_the_manifest_says_so
     """`--real-val DATASET`: every validation also exports and quantises the network and scores
     it without hints through the runtime pipeline on that dataset (here a rendered room stands
     in for the 7-Scenes frames); `models.package` then names the dataset in the manifest. With
-    `--ema` the weight average is scored there too, and `models.runlog` shows its scale."""
+    `--ema` the weight average is scored there too, and `models.runlog` shows its scale. The
+    in-training score is the packaged int8 model's: both calibrate on the same rooms and feeds."""
     from models import runlog
     from models.package import main as package
     from models.train import main
@@ -396,11 +397,17 @@ def test_real_validation_scores_the_packaged_int8_model_and_the_manifest_says_so
     col = header.index("ema_real_no_hint scale")
     assert rows[-1][col] == f"{ema_real['scale_pred_over_gt']:.3f}"
     assert "real_no_hint: abs_rel" in (out / "train.log").read_text()
-    assert package(["--run", str(out), "--data", str(synth_root), "--out", str(tmp_path / "m"),
-                    "--calib-scenes", "1", "--calib-samples", "2"]) == 0
+    assert package(["--run", str(out), "--data", str(synth_root), "--out", str(tmp_path / "m")]) == 0
     manifest = json.loads((tmp_path / "m" / "manifest.json").read_text())
     assert manifest["training"]["real_validation_dataset"] == str(synth_root / "scene_09000")
     assert manifest["training"]["validation"][-1]["real_no_hint"] == real
+    # the packaged int8 files (same step, the package's default calibration) score what training said
+    from edge_app.datasets import open_sequence
+    from edge_app.depth_model import DepthModel
+    from edge_app.model_eval import evaluate_modes
+    packaged = evaluate_modes(open_sequence(synth_root / "scene_09000"), DepthModel(tmp_path / "m", "int8"),
+                              ["no-hint"])[0]["mean"]
+    assert packaged["abs_rel"] == pytest.approx(real["abs_rel"], rel=1e-6)
     with pytest.raises(SystemExit, match="--real-val"):
         main(["--data", str(synth_root), "--out", str(tmp_path / "run2"), "--steps", "1",
               "--real-val", str(tmp_path / "no-such-dataset")])
