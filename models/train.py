@@ -30,6 +30,10 @@ scored at every validation beside the trained weights (`ema_*` records) and pack
 `--hint-refresh-every N` makes the hints again from the current network once the ones in use
 are N steps old (a new `OUT/hints_stepS` folder; the old one can then be deleted).
 
+`--hints-from RUN` takes the hints of another run instead of making them (~15 s per room here),
+when that run made its `hints_stepS` from exactly the weights this run has at its hint start S
+(e.g. two fine-tunes from the same recovered network); otherwise it refuses.
+
 Logs: a progress line every `--log-every` steps (loss parts, samples/s, ETA) and validation
 metrics on held-out seeds every `--val-every` steps, appended to `OUT/val.jsonl` together with
 what the Hint MLP reads from a hint (`models.hint_response.summary`: score weight and pull at
@@ -42,6 +46,7 @@ import copy
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -189,6 +194,33 @@ def real_validation(net: DoubleTake, dataset: Path, calib_seqs: list, frames=Non
     return {f"real_{r['mode'].replace('-', '_')}": {k: r["mean"][k] for k in keep if k in r["mean"]} for r in res}
 
 
+def reuse_hints(src_run: Path, step: int, out: Path, net: DoubleTake, log=print) -> None:
+    """`--hints-from`: hard-link (or copy) `src_run`'s hints made at `step`, and the network that made
+    them, into `out`, after checking that this network is that one, weight for weight. The
+    per-sequence files are checked against the sequences when they are loaded (`hints_for_sequences`)."""
+    src_dir, src_net = src_run / f"hints_step{step}", src_run / f"hints_step{step}_net.pt"
+    if not src_dir.is_dir() or not src_net.is_file():
+        raise SystemExit(f"--hints-from: {src_run} has no hints made at step {step} ({src_dir.name}, {src_net.name})")
+    theirs = torch.load(src_net, map_location="cpu", weights_only=False)["net"]
+    ours = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    if theirs.keys() != ours.keys() or not all(torch.equal(theirs[k], ours[k]) for k in ours):
+        diff = max((float((theirs[k].float() - ours[k].float()).abs().max()) for k in ours
+                    if k in theirs and theirs[k].shape == ours[k].shape), default=float("nan"))
+        raise SystemExit(f"--hints-from: {src_net} is another network than this run's at step {step} "
+                         f"(max |weight difference| {diff:.3g}): its hints would not be this network's; "
+                         "run without --hints-from to make them")
+    dst = out / src_dir.name
+    dst.mkdir(parents=True)
+    files = sorted(src_dir.glob("*.npz"))
+    for f in files + [src_net]:
+        target = (dst if f.suffix == ".npz" else out) / f.name
+        try:
+            os.link(f, target)
+        except OSError:               # another file system
+            shutil.copy2(f, target)
+    log(f"hints: {len(files)} sequences reused from {src_dir} (made by the same weights)")
+
+
 def load_split(root: Path, split: str, image_wh, log=print) -> list:
     """The split's rooms in memory, in seed order; read by several threads (image decoding
     releases the GIL: 160 rooms are minutes of a borrowed GPU's time read one by one)."""
@@ -258,6 +290,9 @@ def main(argv=None) -> int:
                     help="make the hints again from the current network when the hints in use are this many "
                          "steps old (0 = never): a network that has outgrown the one that made its hints "
                          "learns little from them. Idempotent across resumes")
+    ap.add_argument("--hints-from", type=Path, default=None, metavar="RUN",
+                    help="take RUN's hints_stepS instead of making them, if RUN made them from the very weights this "
+                         "run has at its hint start S (refused otherwise); see above")
     ap.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                     help="also keep an exponential moving average of the weights with this decay per step, "
                          "e.g. 0.998 (a horizon of about 500 steps; 0 = off). Why: the learning rate stays at "
@@ -324,6 +359,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"--keep-no-hint: a weight >= 0, got {a.keep_no_hint}")
     if a.keep_no_hint and a.train_only != "all":
         raise SystemExit("--keep-no-hint is for --train-only all (the Hint MLP fine-tune has --keep-weight)")
+    if a.hints_from is not None and not a.hints_from.is_dir():
+        raise SystemExit(f"--hints-from: {a.hints_from} is not a run folder")
     if not 0.0 <= a.ema < 1.0:
         raise SystemExit(f"--ema: a decay in [0, 1) (0 = off), got {a.ema}")
 
@@ -447,6 +484,8 @@ def main(argv=None) -> int:
         (its predictions are cached per sequence, so a chunk that runs out of time resumes)."""
         from .hints import hints_for_sequences
         hdir = a.out / f"hints_step{state['hints']}"
+        if a.hints_from is not None and not hdir.exists():
+            reuse_hints(a.hints_from, state["hints"], a.out, net, log)
         if not hints_for_sequences(net_at_hint_start(), hinted_seqs(), hdir, dev, log=log, deadline=deadline):
             return False
         train.hint_mix = hint_mix / hint_mix.sum()

@@ -588,3 +588,48 @@ def test_a_compact_file_keeps_a_run_that_resumes_from_it(synth_root, tmp_path):
     ck4 = torch.load(run4 / "last.pt", weights_only=False)
     assert ck4["state"]["step"] == 3 and ck4["state"]["hints"] == 2 and ck4["state"]["hints_before"] == 1
     assert (run4 / "hints_step2").is_dir() and "hint stage starts" in (run4 / "train.log").read_text()
+
+
+def test_hints_from_another_run_made_by_the_same_weights_are_reused_and_others_refused(synth_root, tmp_path):
+    """`--hints-from RUN`: a run whose network at its hint start is, weight for weight, the one that
+    made RUN's hints takes them instead of making them; a different network is refused, and so
+    is a hint file made for another length of its sequence."""
+    from models.hints import hints_for_sequences
+    from models.network import CONFIGS, DoubleTake
+    from models.recover import restart_checkpoint
+    from models.train import main
+    first = tmp_path / "first"
+    common = ["--data", str(synth_root), "--batch", "2", "--hint-from", "1", "--val-every", "100",
+              "--log-every", "1", "--threads", "2", "--steps", "2"]
+    assert main(common + ["--out", str(first)]) == 0
+    made = torch.load(first / "hints_step1_net.pt", weights_only=False)["net"]
+
+    def start_from(weights, run):
+        """A run folder at step 1 (before its hint stage) with these weights and a fresh optimiser."""
+        net = DoubleTake(CONFIGS["edge"])
+        net.load_state_dict(weights)
+        restart_checkpoint(run, net, "edge", {"step": 1}, 2e-4, 1, "test", {}, [])
+
+    second = tmp_path / "second"
+    start_from(made, second)
+    assert main(common + ["--out", str(second), "--hints-from", str(first)]) == 0
+    log = (second / "train.log").read_text()
+    assert "3 sequences reused from" in log and "hints scene_" not in log        # none made again
+    for f in sorted((first / "hints_step1").glob("*.npz")):
+        assert (second / "hints_step1" / f.name).read_bytes() == f.read_bytes()
+    assert torch.load(second / "last.pt", weights_only=False)["state"]["step"] == 2
+
+    other = tmp_path / "other"
+    start_from({k: (v + 1e-3 if k == "heads.3.weight" else v) for k, v in made.items()}, other)
+    with pytest.raises(SystemExit, match="another network than this run's at step 1"):
+        main(common + ["--out", str(other), "--hints-from", str(first)])
+    with pytest.raises(SystemExit, match="is not a run folder"):
+        main(common + ["--out", str(tmp_path / "x"), "--hints-from", str(tmp_path / "no-such-run")])
+
+    seq = load_sequence(synth_root / "scene_01000")
+    short = tmp_path / "short"
+    short.mkdir()
+    z = dict(np.load(first / "hints_step1" / "scene_01000.npz"))
+    np.savez(short / "scene_01000.npz", **{k: v[:-1] for k, v in z.items()})
+    with pytest.raises(ValueError, match=r"scene_01000.npz: hints for 13 frames, but scene_01000 has 14"):
+        hints_for_sequences(DoubleTake(CONFIGS["edge"]), [seq], short, "cpu", log=lambda *a: None)
