@@ -83,8 +83,9 @@ def hints_for_sequences(net, seqs: list[TrainSequence], out_dir, dev, log=print,
             done += 1
             rate = done / (time.perf_counter() - t0)
             log(f"hints {s.name}: {len(s)} frames [{done}/{len(todo)}, ETA {(len(todo) - done) / rate / 60:.1f} min]")
-        z = np.load(p)
-        if any(len(z[k]) != len(s) for k in ("part_d", "part_c", "full_d", "full_c")):
+        with np.load(p) as npz:                 # each npz[key] decodes again: read every array once
+            z = {k: npz[k] for k in ("part_d", "part_c", "full_d", "full_c")}
+        if any(len(v) != len(s) for v in z.values()):
             raise ValueError(f"{p}: hints for {len(z['full_d'])} frames, but {s.name} has {len(s)} "
                              "(made for another version of the sequence?)")
         s.hints = {HINT_PARTIAL: (z["part_d"], z["part_c"]), HINT_FULL: (z["full_d"], z["full_c"])}
