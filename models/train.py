@@ -30,7 +30,7 @@ scored at every validation beside the trained weights (`ema_*` records) and pack
 `--hint-refresh-every N` makes the hints again from the current network once the ones in use
 are N steps old (a new `OUT/hints_stepS` folder; the old one can then be deleted).
 
-`--hints-from RUN` takes the hints of another run instead of making them (~15 s per room here),
+`--hints-from RUN` takes the hints of another run instead of making them (19 min for 35 sequences here),
 when that run made its `hints_stepS` from exactly the weights this run has at its hint start S
 (e.g. two fine-tunes from the same recovered network); otherwise it refuses.
 
