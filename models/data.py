@@ -131,6 +131,14 @@ def perturb_pose(rng: np.random.Generator, world_T_cam: np.ndarray, rot_deg: flo
     return world_T_cam @ d
 
 
+def scale_baselines(world_T_cur: np.ndarray, world_T_src_s44: np.ndarray, factor: float) -> np.ndarray:
+    """The source poses with their positions relative to the current camera times `factor` (their
+    orientations kept): the same sources seen from baselines `factor` times as long."""
+    cur_T_src = np.linalg.inv(world_T_cur) @ world_T_src_s44
+    cur_T_src[:, :3, 3] *= factor
+    return world_T_cur @ cur_T_src
+
+
 # truth hints (`TrainSet.truth_hint_p`): relative error (log std) of a hint pixel at confidence 0
 # and at TRUTH_FULL_CONF or more, linear between
 TRUTH_SIGMA_LOW_CONF, TRUTH_SIGMA_FULL_CONF, TRUTH_FULL_CONF = 0.3, 0.02, 0.5
@@ -177,17 +185,32 @@ class TrainSet(torch.utils.data.Dataset):
     renderer's camera heights and distances); on a scaled world only the poses (the cost volume)
     carry the scale. The generator's views have a median depth of 2.5 m (room medians 2.1-3.0 m),
     handheld captures of counters and furniture often less (ICL-NUIM living room: 1.8 m). Off by
-    default: the restarts with it (2026-12-17) got worse on 7-Scenes (README)."""
+    default: the restarts with it (2026-12-17) got worse on 7-Scenes (README).
+    baseline_noise: (share, max factor) or None; with `augment`, that share of the *hinted*
+    samples is given source poses whose positions relative to the current camera are all scaled
+    by one factor, log-uniform in [1/max, max] (after any `pose_noise`; the losses keep the true
+    poses). Such a cost volume agrees with a depth that many times the truth, and the hint, made
+    with the true poses, is what says so. Why: on 4 of the 7-Scenes dev keyframes the images
+    agree with a depth 1.18-1.38x the truth, with the epipolar geometry right and only the
+    baselines' length off (README, "Source poses checked against the images"), and scaling each
+    hinted prediction to the map mends them (`--map-scale`); whole-network pose noise taught the
+    network to distrust matching everywhere and cost the rendered rooms. No-hint samples keep
+    their poses: without a hint nothing in the sample says the scale is off. Off by default."""
 
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
                  hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None,
                  camera_augment: bool = False, truth_hint_p: float = 0.0,
                  scale_range: Optional[tuple[float, float]] = None,
-                 pose_noise: Optional[tuple[float, float]] = None):
+                 pose_noise: Optional[tuple[float, float]] = None,
+                 baseline_noise: Optional[tuple[float, float]] = None):
         if scale_range is not None and not (0 < scale_range[0] <= scale_range[1]):
             raise ValueError(f"scale_range: want 0 < lo <= hi, got {scale_range}")
         if pose_noise is not None and (len(pose_noise) != 2 or not all(np.isfinite(v) and v >= 0 for v in pose_noise)):
             raise ValueError(f"pose_noise: want (rotation degrees, translation metres) >= 0, got {pose_noise}")
+        if baseline_noise is not None and (len(baseline_noise) != 2 or not 0 <= baseline_noise[0] <= 1
+                                           or not (np.isfinite(baseline_noise[1]) and baseline_noise[1] >= 1)):
+            raise ValueError(f"baseline_noise: want (share in [0, 1], max factor >= 1), got {baseline_noise}")
+        self.baseline_noise = baseline_noise
         self.scale_range = scale_range
         self.pose_noise = pose_noise
         self.seqs = seqs
@@ -246,6 +269,13 @@ class TrainSet(torch.utils.data.Dataset):
             u = rng.uniform()
             extra["world_T_src_in"] = torch.from_numpy(np.stack(
                 [perturb_pose(rng, T, u * self.pose_noise[0], u * self.pose_noise[1]) for T in poses[1:]]).astype(f32))
+        if self.augment and self.baseline_noise is not None:
+            # every sample carries the key, so that batches of scaled and unscaled samples collate
+            given = extra["world_T_src_in"].numpy().astype(np.float64) if extra else poses[1:]
+            share, top = self.baseline_noise
+            if kind != HINT_NONE and rng.random() < share:
+                given = scale_baselines(poses[0], given, float(np.exp(rng.uniform(-np.log(top), np.log(top)))))
+            extra["world_T_src_in"] = torch.from_numpy(given.astype(f32))
         return {**extra, "cur_rgb": torch.from_numpy(normalise_rgb(rgb[0])),
                 "src_rgb": torch.from_numpy(np.stack([normalise_rgb(x) for x in rgb[1:]])),
                 "K": torch.from_numpy(K.astype(f32)), "K_out": torch.from_numpy(Kh.astype(f32)),

@@ -307,6 +307,11 @@ def main(argv=None) -> int:
                     help="perturb the source poses the network is given: per-axis normal, with at most these "
                          "standard deviations (rotation degrees, translation metres; times a uniform factor per "
                          "sample), e.g. 2,0.03; the losses keep the true poses; off by default (models.data.TrainSet)")
+    ap.add_argument("--baseline-noise", default=None, metavar="SHARE,MAX",
+                    help="give that share of the hinted samples source poses whose positions relative to the "
+                         "current camera are scaled by one factor, log-uniform in [1/MAX, MAX], e.g. 0.5,1.4: "
+                         "the cost volume then agrees with a depth that many times the truth, and the hint is "
+                         "what says so; the losses keep the true poses; off by default (models.data.TrainSet)")
     ap.add_argument("--freeze-norms", action="store_true",
                     help="keep every BatchNorm in eval mode (its running statistics, not the batch's; "
                          "statistics not updated; scale and shift still train), for fine-tuning")
@@ -353,6 +358,8 @@ def main(argv=None) -> int:
                         lambda lo, hi: 0 < lo <= hi < math.inf)
     pose_noise = _pair(a.pose_noise, "--pose-noise", "'DEG,M' (two numbers >= 0)",
                        lambda r, t: math.isfinite(r) and math.isfinite(t) and r >= 0 and t >= 0)
+    baseline_noise = _pair(a.baseline_noise, "--baseline-noise", "'SHARE,MAX' with SHARE in [0, 1] and MAX >= 1",
+                           lambda p, m: 0 <= p <= 1 and 1 <= m < math.inf)
     if not 0.0 <= a.truth_hints <= 1.0:
         raise SystemExit(f"--truth-hints: a share in [0, 1], got {a.truth_hints}")
     if a.keep_no_hint < 0 or not math.isfinite(a.keep_no_hint):
@@ -469,7 +476,8 @@ def main(argv=None) -> int:
         log(f"extra: {p} ({len(train_seqs[-1])} frames)")
     val_seqs = load_split(a.data, "val", cfg.image_wh, log)
     train = TrainSet(train_seqs, cfg.sources, augment=True, seed=a.seed, camera_augment=a.camera_augment,
-                     truth_hint_p=a.truth_hints, scale_range=scale_range, pose_noise=pose_noise)
+                     truth_hint_p=a.truth_hints, scale_range=scale_range, pose_noise=pose_noise,
+                     baseline_noise=baseline_noise)
     val_all = TrainSet(val_seqs, cfg.sources, augment=False)
     pick = np.linspace(0, len(val_all) - 1, min(a.val_samples, len(val_all))).astype(int)
     val = TrainSet(val_seqs, cfg.sources, augment=False, samples=[val_all.items[i] for i in pick])

@@ -131,6 +131,60 @@ def test_pose_noise_moves_only_the_source_poses_the_network_sees(synth_root, tmp
             main(["--data", str(synth_root), "--out", str(tmp_path / "run"), f"--pose-noise={bad}"])
 
 
+def test_baseline_noise_scales_the_hinted_samples_baselines_so_matching_agrees_with_scaled_depth(synth_root, tmp_path):
+    """--baseline-noise: on about its share of the hinted samples (none without a hint, none
+    without augmentation), the source poses the network sees keep their orientations and have
+    their positions relative to the current camera times one factor in [1/max, max]; the
+    source depth times that factor then warps onto the current depth times it, i.e. the cost
+    volume agrees with a scaled world; the true poses and everything else are unchanged."""
+    seq = load_sequence(synth_root / "scene_01000")
+    N, h, w = seq.depth.shape
+    seq.hints = {HINT_FULL: (np.full((N, h, w), 2, np.float16), np.full((N, h, w), 0.5, np.float16))}
+    mix = (0.4, 0.6, 0.0)
+    plain = TrainSet([seq], 4, augment=True, seed=7, hint_mix=mix)
+    noisy = TrainSet([seq], 4, augment=True, seed=7, hint_mix=mix, baseline_noise=(0.5, 1.4))
+    factors, hinted, errs = [], 0, []
+    for e, k in [(e, k) for e in range(6) for k in range(len(plain))]:
+        plain.epoch = noisy.epoch = e
+        a, b = plain[k], noisy[k]
+        for key in ("cur_rgb", "src_rgb", "world_T_cur", "world_T_src", "gt", "src_gt", "hint_depth", "hint_kind"):
+            assert torch.equal(a[key], b[key]) if torch.is_tensor(a[key]) else a[key] == b[key], key
+        hinted += b["hint_kind"] != HINT_NONE
+        if torch.equal(b["world_T_src_in"], b["world_T_src"]):
+            continue
+        assert b["hint_kind"] != HINT_NONE
+        T_cur = b["world_T_cur"].numpy().astype(np.float64)
+        rel = np.linalg.inv(T_cur) @ b["world_T_src"].numpy().astype(np.float64)
+        rel_in = np.linalg.inv(T_cur) @ b["world_T_src_in"].numpy().astype(np.float64)
+        assert np.allclose(rel[:, :3, :3], rel_in[:, :3, :3], atol=1e-5)
+        moved = np.linalg.norm(rel[:, :3, 3], axis=1) > 0.02
+        f = np.linalg.norm(rel_in[moved, :3, 3], axis=1) / np.linalg.norm(rel[moved, :3, 3], axis=1)
+        assert np.allclose(f, f[0], rtol=1e-3) and 1 / 1.4 - 1e-3 < f[0] < 1.4 + 1e-3
+        assert np.allclose(rel_in[moved, :3, 3], f[0] * rel[moved, :3, 3], atol=1e-4)
+        factors.append(f[0])
+        K = b["K_out"].numpy().astype(np.float64)
+        gt, src_gt = b["gt"][0].numpy(), b["src_gt"][int(np.argmax(moved)), 0].numpy()
+        T_in = b["world_T_src_in"].numpy()[int(np.argmax(moved))].astype(np.float64)
+        warped = warp_depth(src_gt * f[0], K, T_in, K, T_cur, (gt.shape[1], gt.shape[0]))
+        m = (warped > 0) & (gt > 0)
+        errs.append(np.median(np.abs(warped[m] - f[0] * gt[m])))
+    assert 0.3 * hinted < len(factors) < 0.7 * hinted, (len(factors), hinted)
+    assert min(factors) < 0.9 and max(factors) > 1.1
+    assert np.median(errs) < 0.02
+    assert all("world_T_src_in" not in TrainSet([seq], 4, augment=False, hint_mix=mix, baseline_noise=(1.0, 1.4))[k]
+               for k in range(5))
+    # scaled and unscaled samples collate into one batch
+    batch = torch.utils.data.default_collate([noisy[k] for k in range(len(noisy))])
+    assert batch["world_T_src_in"].shape == batch["world_T_src"].shape
+    for bad in ((1.5, 1.4), (0.5, 0.9)):
+        with pytest.raises(ValueError, match="baseline_noise"):
+            TrainSet([seq], 4, baseline_noise=bad)
+    from models.train import main
+    for bad in ("0.5", "a,b", "2,1.4", "0.5,0.5"):
+        with pytest.raises(SystemExit, match="--baseline-noise"):
+            main(["--data", str(synth_root), "--out", str(tmp_path / "run"), f"--baseline-noise={bad}"])
+
+
 def test_hint_mix_and_missing_hints(synth_root):
     seq = load_sequence(synth_root / "scene_01001")
     ds = TrainSet([seq], 4, augment=False, hint_mix=(0.0, 0.5, 0.5))
