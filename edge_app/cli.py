@@ -314,12 +314,12 @@ def cmd_eval_hints(args) -> int:
         from .rooms_eval import format_rooms_probe_table, probe_rooms
         res = _with_rooms(args, lambda seeds, root: probe_rooms(
             model, seeds, root, args.wrong_scale, confs, args.room_frames,
-            progress=None if args.quiet else frame_bar, log=_log(args)))
+            progress=None if args.quiet else frame_bar, log=_log(args), pose_scale=args.pose_scale))
         print(format_rooms_probe_table(res))
         _write_json(args.json, res)
         return 0
     res = probe_hints(open_sequence(args.dataset), model, args.wrong_scale, confs, frames=args.frames,
-                      progress=None if args.quiet else frame_bar, flat=args.flat)
+                      progress=None if args.quiet else frame_bar, flat=args.flat, pose_scale=args.pose_scale)
     print(format_probe_table(res))
     _write_json(args.json, {"dataset": str(args.dataset), **res})
     return 0
@@ -587,6 +587,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flat", action="store_true",
                    help="also predict with the frame itself as every source (flat matching, no hint): the "
                         "depth the model falls back on where matching says nothing")
+    p.add_argument("--pose-scale", type=float, default=None, metavar="F",
+                   help="also predict with the sources' baselines F times too long and too short (F > 1), "
+                        "without a hint and with the correct one: does a hint overrule matching that poses "
+                        "with a scale error mislead (as on the 7-Scenes keyframes `eval consistency` flags)?")
     p.add_argument("--json", default=None)
 
     p = add(ev, "int8", cmd_eval_int8, "how far the int8 graphs' depth is from the fp32 graphs' on this CPU, "

@@ -14,6 +14,15 @@ def invert_T(a_T_b: np.ndarray) -> np.ndarray:
     return b_T_a
 
 
+def scale_baselines(world_T_cur: np.ndarray, world_T_src_n44: np.ndarray, factor: float) -> np.ndarray:
+    """The source poses with their positions relative to the current camera times `factor`, their
+    orientations kept: the sources as a pose estimate with a scale error would give them (a cost
+    volume built with them agrees with the true depth times `factor`)."""
+    cur_T_src = invert_T(world_T_cur) @ np.asarray(world_T_src_n44, np.float64)
+    cur_T_src[..., :3, 3] *= factor
+    return world_T_cur @ cur_T_src
+
+
 def rotation_angle_deg(R_33: np.ndarray) -> float:
     """Angle (degrees) of a rotation matrix."""
     return float(np.degrees(np.arccos(np.clip((np.trace(R_33) - 1) / 2, -1.0, 1.0))))

@@ -17,6 +17,13 @@ With `flat=True` one more case, "flat matching", predicts each keyframe without 
 the current frame itself as every source, at its own pose: every plane matches equally, so the
 depth is what the network falls back on where matching says nothing (the reference against
 which a hint, or a weak real match, moves it).
+
+With `pose_scale=F`, cases with the sources' baselines (their positions relative to the
+keyframe) F times too long and F times too short, without a hint and with the correct hint at
+each confidence: matching then agrees with the truth times F (or ÷ F), and only the hint says
+otherwise. That is what the 7-Scenes dev keyframes whose poses disagree with their images need
+(README, "Do the dev frames agree with themselves?"), measured where the poses are otherwise
+exact.
 """
 from __future__ import annotations
 
@@ -25,6 +32,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from .depth_model import DepthModel
+from .geometry import scale_baselines
 from .keyframes import KeyframeBuffer, posed_frames
 from .metrics import depth_metrics, mean_metrics, sample_at_size
 
@@ -42,9 +50,17 @@ def _at_output(depth_hw: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
 FLAT = "flat matching"
 
 
-def case_names(confidences: Sequence[float] = DEFAULT_CONFIDENCES, flat: bool = False) -> list[str]:
+def _scaled_names(pose_scale: float, confidences: Sequence[float]) -> list[tuple[str, float, Optional[float]]]:
+    """(case name, baseline factor, correct hint's confidence or None) of the off-scale cases."""
+    return [(f"poses {sign}{pose_scale:g}" + ("" if c is None else f" + correct @ {c:g}"), f, c)
+            for sign, f in (("x", pose_scale), ("÷", 1.0 / pose_scale)) for c in (None, *confidences)]
+
+
+def case_names(confidences: Sequence[float] = DEFAULT_CONFIDENCES, flat: bool = False,
+               pose_scale: Optional[float] = None) -> list[str]:
     return (["no hint"] + [f"{kind} @ {c:g}" for kind in ("correct", "far", "near") for c in confidences]
-            + ([FLAT] if flat else []))
+            + ([FLAT] if flat else [])
+            + ([n for n, _, _ in _scaled_names(pose_scale, confidences)] if pose_scale else []))
 
 
 def keyframes_with_sources(seq, model: DepthModel, frames: Optional[int] = None,
@@ -71,16 +87,21 @@ def keyframes_with_sources(seq, model: DepthModel, frames: Optional[int] = None,
 
 def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
                 confidences: Sequence[float] = DEFAULT_CONFIDENCES, frames: Optional[int] = None,
-                progress: Optional[Callable] = None, flat: bool = False) -> dict:
+                progress: Optional[Callable] = None, flat: bool = False,
+                pose_scale: Optional[float] = None) -> dict:
     """{"cases": {name: mean metrics}, "wrong": {confidence: mean Abs Rel of far and near},
     "keyframes": n, ...} over the keyframes of `seq` (a
     dataset with ground-truth depth; the first `frames` frames if given). `progress` wraps the
-    frame loop (e.g. tqdm). `flat` adds the "flat matching" case (module docstring)."""
+    frame loop (e.g. tqdm). `flat` adds the "flat matching" case; `pose_scale` the off-scale
+    cases and "off_scale": {"none": mean Abs Rel of x and ÷ without a hint, "correct":
+    {confidence: the same with the correct hint}} (module docstring)."""
     if wrong_scale <= 0 or not np.isfinite(wrong_scale):
         raise ValueError(f"wrong_scale must be a positive factor, got {wrong_scale}")
+    if pose_scale is not None and not (np.isfinite(pose_scale) and pose_scale > 1):
+        raise ValueError(f"pose_scale must be a factor > 1, got {pose_scale}")
     if not confidences or any(not 0 < c <= 1 for c in confidences):
         raise ValueError(f"confidences must be in (0, 1], got {list(confidences)}")
-    names = case_names(confidences, flat)
+    names = case_names(confidences, flat, pose_scale)
     per: dict[str, list] = {n: [] for n in names}
     for f, prep, feats, T, src_feats, src_poses in keyframes_with_sources(seq, model, frames, progress):
         gt_out = _at_output(f.depth_hw, model.output_wh)
@@ -90,6 +111,9 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
         runs = [(src_feats, src_poses, hd, hc) for hd, hc in hints]
         if flat:
             runs.append(([feats] * len(src_feats), [T] * len(src_poses), None, None))
+        for _, factor, c in _scaled_names(pose_scale, confidences) if pose_scale else []:
+            runs.append((src_feats, list(scale_baselines(T, np.stack(src_poses), factor)),
+                         *((None, None) if c is None else (gt_out, has * np.float32(c)))))
         for name, (sf, sp, hd, hc) in zip(names, runs, strict=True):
             pred = model.predict(prep, feats, sf, T, sp, hd, hc)
             m = depth_metrics(f.depth_hw, pred)
@@ -99,8 +123,13 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
         raise ValueError("no keyframe with sources and valid ground truth to probe")
     cases = {k: mean_metrics(v) for k, v in per.items()}
     wrong = {c: 0.5 * (cases[f"far @ {c:g}"]["abs_rel"] + cases[f"near @ {c:g}"]["abs_rel"]) for c in confidences}
-    return {"cases": cases, "wrong": wrong, "keyframes": cases["no hint"]["frames"], "wrong_scale": wrong_scale,
-            "confidences": list(confidences), "model": model.model_id}
+    out = {"cases": cases, "wrong": wrong, "keyframes": cases["no hint"]["frames"], "wrong_scale": wrong_scale,
+           "confidences": list(confidences), "model": model.model_id}
+    if pose_scale:
+        def both(c):
+            return float(np.mean([cases[n]["abs_rel"] for n, _, cc in _scaled_names(pose_scale, confidences) if cc == c]))
+        out.update(pose_scale=pose_scale, off_scale={"none": both(None), "correct": {c: both(c) for c in confidences}})
+    return out
 
 
 def hint_effect(res: dict) -> dict:
@@ -111,21 +140,39 @@ def hint_effect(res: dict) -> dict:
     base = res["cases"]["no hint"]["abs_rel"]
     confs = res["confidences"]
     lo, hi = min(confs), max(confs)
-    return {"correct_lowers": {c: bool(res["cases"][f"correct @ {c:g}"]["abs_rel"] < base) for c in confs},
-            "wrong_less_at_low": bool(res["wrong"][lo] < res["wrong"][hi]) if lo != hi else None}
+    out = {"correct_lowers": {c: bool(res["cases"][f"correct @ {c:g}"]["abs_rel"] < base) for c in confs},
+           "wrong_less_at_low": bool(res["wrong"][lo] < res["wrong"][hi]) if lo != hi else None}
+    if "off_scale" in res:
+        off = res["off_scale"]
+        out["hint_mends_poses"] = {c: bool(off["correct"][c] < off["none"]) for c in confs}
+    return out
+
+
+def _taken_back(base: float, off: float, off_hinted: float) -> float:
+    """The share of the Abs Rel that off-scale poses add which the correct hint removes (nan
+    when the poses add nothing)."""
+    return (off - off_hinted) / (off - base) if off > base else float("nan")
 
 
 def format_probe_table(res: dict) -> str:
     """One row per case: Abs Rel, its change against no hint, δ<1.25, median scale."""
     base = res["cases"]["no hint"]["abs_rel"]
-    head = f"{'hint':16s} {'Abs Rel':>8s} {'vs none':>8s} {'δ<1.25':>7s} {'scale':>6s}"
+    w = max(16, *(len(n) for n in res["cases"]))
+    head = f"{'hint':{w}s} {'Abs Rel':>8s} {'vs none':>8s} {'δ<1.25':>7s} {'scale':>6s}"
     lines = [f"hint response of {res['model']} on {res['keyframes']} keyframes "
              f"(far / near = ground truth x / ÷ {res['wrong_scale']:g})", head, "-" * len(head)]
     for name, m in res["cases"].items():
-        lines.append(f"{name:16s} {m['abs_rel']:8.4f} {100 * (m['abs_rel'] / base - 1):+7.1f}% "
+        lines.append(f"{name:{w}s} {m['abs_rel']:8.4f} {100 * (m['abs_rel'] / base - 1):+7.1f}% "
                      f"{m['a25']:7.2f} {m['scale_pred_over_gt']:6.3f}")
     for c, v in res["wrong"].items():
-        lines.append(f"{'wrong @ ' + format(c, 'g'):16s} {v:8.4f} {100 * (v / base - 1):+7.1f}%   (mean of far and near)")
+        lines.append(f"{'wrong @ ' + format(c, 'g'):{w}s} {v:8.4f} {100 * (v / base - 1):+7.1f}%   (mean of far and near)")
+    if "off_scale" in res:
+        off = res["off_scale"]
+        lines.append(f"{'poses off':{w}s} {off['none']:8.4f} {100 * (off['none'] / base - 1):+7.1f}%   "
+                     f"(baselines x and ÷ {res['pose_scale']:g}, no hint)")
+        for c, v in off["correct"].items():
+            lines.append(f"{'off + hint @ ' + format(c, 'g'):{w}s} {v:8.4f} {100 * (v / base - 1):+7.1f}%   "
+                         f"(the correct hint takes back {100 * _taken_back(base, off['none'], v):.0f} % of what the poses added)")
     e = hint_effect(res)
     lines.append("issue 4's hint effect: a correct hint lowers the error "
                  + ", ".join(f"at {c:g}: {'yes' if ok else 'no'}" for c, ok in e["correct_lowers"].items())

@@ -120,26 +120,34 @@ def format_rooms_modes_table(res: dict) -> str:
 
 def probe_rooms(model: DepthModel, seeds: Sequence[int], root, wrong_scale: float = 1.25,
                 confidences: Sequence[float] = (0.05, 0.5), room_frames: int = ROOM_FRAMES,
-                progress: Optional[Callable] = None, log: Callable = print) -> dict:
+                progress: Optional[Callable] = None, log: Callable = print,
+                pose_scale: Optional[float] = None) -> dict:
     """`probe_hints` on each room: {"rooms": [{"seed", "path", **probe, "effect": hint_effect}],
-    "passed": {"correct_lowers": {conf: rooms}, "wrong_less_at_low": rooms}, ...}."""
+    "passed": {"correct_lowers": {conf: rooms}, "wrong_less_at_low": rooms}, ...}; with
+    `pose_scale`, also the off-scale cases, and "passed"["hint_mends_poses"]: {conf: rooms where
+    the correct hint lowers the error of off-scale poses}."""
     from .datasets import open_sequence
     from .hint_probe import hint_effect, probe_hints
     rooms = []
     for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log)):
-        p = probe_hints(open_sequence(path), model, wrong_scale, confidences, progress=progress)
+        p = probe_hints(open_sequence(path), model, wrong_scale, confidences, progress=progress, pose_scale=pose_scale)
         rooms.append({"seed": seed, "path": str(path), **p, "effect": hint_effect(p)})
     passed = {"correct_lowers": {c: sum(r["effect"]["correct_lowers"][c] for r in rooms) for c in confidences},
               "wrong_less_at_low": sum(r["effect"]["wrong_less_at_low"] for r in rooms)}
+    if pose_scale:
+        passed["hint_mends_poses"] = {c: sum(r["effect"]["hint_mends_poses"][c] for r in rooms) for c in confidences}
     return {"model": model.model_id, "room_frames": room_frames, "wrong_scale": wrong_scale,
-            "confidences": list(confidences), "rooms": rooms, "passed": passed}
+            "confidences": list(confidences), "rooms": rooms, "passed": passed,
+            **({"pose_scale": pose_scale} if pose_scale else {})}
 
 
 def format_rooms_probe_table(res: dict) -> str:
     """One row per room: no-hint Abs Rel, the change with a correct and a wrong hint at each
     confidence; then the mean change and how many rooms show what issue 4 asks of the Hint MLP."""
     confs = res["confidences"]
-    cols = [f"correct {c:g}" for c in confs] + [f"wrong {c:g}" for c in confs]
+    off = "pose_scale" in res
+    cols = ([f"correct {c:g}" for c in confs] + [f"wrong {c:g}" for c in confs]
+            + (["poses off"] + [f"off+hint {c:g}" for c in confs] if off else []))
     head = f"{'room':>8s} {'kf':>3s} {'no hint':>8s}" + "".join(f" {c:>11s}" for c in cols)
     lines = [f"hint response of {res['model']} on {len(res['rooms'])} unseen rooms ({res['room_frames']} frames "
              f"each; Abs Rel change against no hint; wrong = mean of ground truth x and ÷ {res['wrong_scale']:g})",
@@ -149,6 +157,8 @@ def format_rooms_probe_table(res: dict) -> str:
         base = r["cases"]["no hint"]["abs_rel"]
         ch = [100 * (r["cases"][f"correct @ {c:g}"]["abs_rel"] / base - 1) for c in confs]
         ch += [100 * (r["wrong"][c] / base - 1) for c in confs]
+        if off:
+            ch += [100 * (v / base - 1) for v in (r["off_scale"]["none"], *(r["off_scale"]["correct"][c] for c in confs))]
         changes.append(ch)
         lines.append(f"{r['seed']:>8d} {r['keyframes']:>3d} {base:8.4f}" + "".join(f" {x:+10.1f}%" for x in ch))
     lines.append("-" * len(head))
@@ -158,4 +168,8 @@ def format_rooms_probe_table(res: dict) -> str:
     lines.append("issue 4's hint effect, rooms that show it: a correct hint lowers the error "
                  + ", ".join(f"{p['correct_lowers'][c]}/{n} at {c:g}" for c in confs)
                  + f"; a wrong hint hurts less at {min(confs):g} than at {max(confs):g}: {p['wrong_less_at_low']}/{n}")
+    if off:
+        lines.append(f"poses off = source baselines x and ÷ {res['pose_scale']:g} (mean), no hint; off+hint: the same "
+                     "with the correct hint; rooms where that hint lowers their error: "
+                     + ", ".join(f"{p['hint_mends_poses'][c]}/{n} at {c:g}" for c in confs))
     return "\n".join(lines)

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from edge_app.datasets import open_sequence
 from edge_app.frame import scale_K
+from edge_app.geometry import scale_baselines
 from edge_app.keyframes import KeyframeBuffer, choose_sources
 from edge_app.metrics import sample_at_size
 
@@ -129,14 +130,6 @@ def perturb_pose(rng: np.random.Generator, world_T_cam: np.ndarray, rot_deg: flo
     d[:3, :3] = cv2.Rodrigues(rng.normal(0.0, np.radians(rot_deg), 3))[0]
     d[:3, 3] = rng.normal(0.0, trans_m, 3)
     return world_T_cam @ d
-
-
-def scale_baselines(world_T_cur: np.ndarray, world_T_src_s44: np.ndarray, factor: float) -> np.ndarray:
-    """The source poses with their positions relative to the current camera times `factor` (their
-    orientations kept): the same sources seen from baselines `factor` times as long."""
-    cur_T_src = np.linalg.inv(world_T_cur) @ world_T_src_s44
-    cur_T_src[:, :3, 3] *= factor
-    return world_T_cur @ cur_T_src
 
 
 # truth hints (`TrainSet.truth_hint_p`): relative error (log std) of a hint pixel at confidence 0

@@ -20,7 +20,8 @@ def room(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def probe(room):
-    return probe_hints(room, DepthModel(precision="int8"), wrong_scale=1.25, confidences=(0.05, 0.5), flat=True)
+    return probe_hints(room, DepthModel(precision="int8"), wrong_scale=1.25, confidences=(0.05, 0.5), flat=True,
+                       pose_scale=1.3)
 
 
 def test_probe_predicts_the_keyframes_the_pipeline_predicts(room, probe):
@@ -28,7 +29,7 @@ def test_probe_predicts_the_keyframes_the_pipeline_predicts(room, probe):
     from edge_app.model_eval import evaluate_modes
     run = evaluate_modes(room, DepthModel(precision="int8"), ["no-hint"])[0]["mean"]
     c = probe["cases"]
-    assert list(c) == case_names((0.05, 0.5), flat=True) and probe["keyframes"] == run["frames"] >= 5
+    assert list(c) == case_names((0.05, 0.5), flat=True, pose_scale=1.3) and probe["keyframes"] == run["frames"] >= 5
     assert abs(c["no hint"]["abs_rel"] - run["abs_rel"]) < 1e-4      # float noise only
 
 
@@ -50,21 +51,44 @@ def test_flat_matching_loses_what_matching_gives(probe):
     assert c["flat matching"]["abs_rel"] > 1.25 * c["no hint"]["abs_rel"]     # shipped: 1.51x (photo textures), 1.72x (procedural)
 
 
+def test_off_scale_poses_move_the_depth_their_way(probe):
+    """`pose_scale`: with the sources' baselines 1.3x too long the depth comes out farther, 1.3x
+    too short nearer, and the error rises on both sides, on the same keyframes (on a rendered
+    room the shipped model follows its cost volume); "off_scale" holds the means of the two."""
+    c, none = probe["cases"], probe["cases"]["no hint"]
+    far, near = c["poses x1.3"], c["poses ÷1.3"]
+    assert far["frames"] == near["frames"] == none["frames"]
+    # shipped int8, 2026-12-25, `eval hints --pose-scale 1.3` on room 27182 (40 frames): scale
+    # 0.933 -> 1.126 / 0.745, Abs Rel .0875 -> .157 / .253
+    assert far["scale_pred_over_gt"] > 1.08 * none["scale_pred_over_gt"]
+    assert near["scale_pred_over_gt"] < none["scale_pred_over_gt"] / 1.08
+    assert min(far["abs_rel"], near["abs_rel"]) > none["abs_rel"]
+    off = probe["off_scale"]
+    assert off["none"] == pytest.approx(0.5 * (far["abs_rel"] + near["abs_rel"]))
+    assert off["correct"][0.5] == pytest.approx(0.5 * (c["poses x1.3 + correct @ 0.5"]["abs_rel"]
+                                                       + c["poses ÷1.3 + correct @ 0.5"]["abs_rel"]))
+    from edge_app.hint_probe import hint_effect
+    assert hint_effect(probe)["hint_mends_poses"] == {k: off["correct"][k] < off["none"] for k in (0.05, 0.5)}
+
+
 def test_bad_probe_settings_name_the_problem(room):
     model = DepthModel(precision="int8")
     with pytest.raises(ValueError, match="wrong_scale"):
         probe_hints(room, model, wrong_scale=0.0)
     with pytest.raises(ValueError, match="confidences"):
         probe_hints(room, model, confidences=(0.5, 2.0))
+    with pytest.raises(ValueError, match="pose_scale"):
+        probe_hints(room, model, pose_scale=0.8)
 
 
 def test_cli_prints_the_table_and_writes_json(room, tmp_path):
     out = tmp_path / "probe.json"
     r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "hints", "--dataset", str(room.path),
-                        "--frames", "16", "--flat", "--json", str(out), "--quiet"], capture_output=True, text=True,
+                        "--frames", "16", "--flat", "--pose-scale", "1.3", "--json", str(out), "--quiet"], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stderr
     assert "correct @ 0.5" in r.stdout and "vs none" in r.stdout and "flat matching" in r.stdout
+    assert "poses ÷1.3 + correct @ 0.05" in r.stdout and "takes back" in r.stdout
     res = json.loads(out.read_text())
     assert res["cases"]["no hint"]["frames"] == res["keyframes"] >= 1
 

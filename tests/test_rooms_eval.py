@@ -58,21 +58,27 @@ def test_hint_probe_over_rooms(tmp_path):
     rooms = tmp_path / "rooms"
     out = tmp_path / "probe.json"
     r = _cli("eval", "hints", "--rooms", "27182,31415", "--room-frames", "16", "--rooms-dir", str(rooms),
-             "--json", str(out), "--quiet")
+             "--pose-scale", "1.3", "--json", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     assert "2 unseen rooms" in r.stdout and "rooms that show it" in r.stdout
+    assert "off+hint 0.5" in r.stdout and "baselines x and ÷ 1.3" in r.stdout
     res = json.loads(out.read_text())
     assert [x["seed"] for x in res["rooms"]] == [27182, 31415]
     # a room's row is `probe_hints` on its folder
-    one = probe_hints(open_sequence(rooms / "scene_27182"), DepthModel(precision="int8"), 1.25, (0.05, 0.5))
+    one = probe_hints(open_sequence(rooms / "scene_27182"), DepthModel(precision="int8"), 1.25, (0.05, 0.5),
+                      pose_scale=1.3)
     row = res["rooms"][0]
     assert row["keyframes"] == one["keyframes"] >= 3
     for case, m in one["cases"].items():
         assert row["cases"][case]["abs_rel"] == pytest.approx(m["abs_rel"], abs=1e-6)
     # the summary counts the rooms' own criteria
-    eff = [hint_effect({**x, "wrong": {float(k): v for k, v in x["wrong"].items()}}) for x in res["rooms"]]
+    eff = [hint_effect({**x, "wrong": {float(k): v for k, v in x["wrong"].items()},
+                        "off_scale": {**x["off_scale"], "correct": {float(k): v for k, v in x["off_scale"]["correct"].items()}}})
+           for x in res["rooms"]]
     assert res["passed"]["wrong_less_at_low"] == sum(e["wrong_less_at_low"] for e in eff)
     assert res["passed"]["correct_lowers"]["0.5"] == sum(e["correct_lowers"][0.5] for e in eff)
+    assert res["passed"]["hint_mends_poses"]["0.05"] == sum(e["hint_mends_poses"][0.05] for e in eff)
+    assert "poses x1.3 + correct @ 0.5" in row["cases"]
     # the rendered rooms are reused by the next call
     stamp = (rooms / "scene_27182" / "scene.json").stat().st_mtime_ns
     r = _cli("eval", "model", "--rooms", "27182,31415", "--room-frames", "16", "--rooms-dir", str(rooms),
