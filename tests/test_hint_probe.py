@@ -35,11 +35,31 @@ def test_probe_predicts_the_keyframes_the_pipeline_predicts(room, probe):
 
 def test_hints_reach_the_model(probe):
     """A hint 25 % too near at high confidence gives nearer depth than one 25 % too far. (Whether
-    a model *uses* hints well is what the probe measures; the shipped one does not yet: README.)"""
+    a model *uses* hints well is what the probe measures: next test and README.)"""
     c = probe["cases"]
     assert c["near @ 0.5"]["scale_pred_over_gt"] < c["far @ 0.5"]["scale_pred_over_gt"]
     assert set(probe["wrong"]) == {0.05, 0.5}
     assert probe["wrong"][0.5] == pytest.approx(0.5 * (c["far @ 0.5"]["abs_rel"] + c["near @ 0.5"]["abs_rel"]))
+
+
+def test_the_shipped_model_shows_the_hint_effect_issue_4_asks_for(probe):
+    """Issue 4: a correct hint lowers the error (at both confidences), and a wrong hint hurts less
+    at low confidence than at high. On this room (27182, fixed before the model was chosen) the
+    shipped model (2026-12-25, run N's weight average) does both: correct .0753 / .0757 against
+    .0836 without a hint, wrong .0804 at 0.05 against .0833 at 0.5 (int8, AMD EPYC). Over the
+    five unseen rooms of `eval hints --rooms` it does in 4/5 and 3/5 rooms (correct at 0.05 /
+    0.5) and 5/5 (wrong); the step-3978 model before it in 2/5, 0/5 and 5/5 (README)."""
+    from edge_app.hint_probe import hint_effect
+    assert hint_effect(probe) == {"correct_lowers": {0.05: True, 0.5: True}, "wrong_less_at_low": True,
+                                  "hint_mends_poses": {0.05: True, 0.5: True}}
+
+
+def test_a_correct_hint_takes_back_a_fifth_of_what_off_scale_poses_add(probe):
+    """With the sources' baselines x and ÷ 1.3, the correct hint at confidence 0.5 removes at least
+    a fifth of the error the poses add: what `--baseline-noise` trained into the shipped model
+    (room 27182: 32 %, the step-3978 model 10 %; five rooms: 22-36 % against 5-13 %)."""
+    base, off = probe["cases"]["no hint"]["abs_rel"], probe["off_scale"]
+    assert (off["none"] - off["correct"][0.5]) / (off["none"] - base) > 0.2
 
 
 def test_flat_matching_loses_what_matching_gives(probe):

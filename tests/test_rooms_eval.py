@@ -49,7 +49,7 @@ def _result(no_hint, correct, wrong):
 def test_hint_effect_reads_the_two_criteria():
     good = hint_effect(_result(0.10, (0.09, 0.07), (0.105, 0.12)))
     assert good == {"correct_lowers": {0.05: True, 0.5: True}, "wrong_less_at_low": True}
-    # the shipped model on most rendered rooms: a correct hint at 0.5 hurts
+    # the step-3978 model on most rendered rooms: a correct hint at 0.5 hurts
     bad = hint_effect(_result(0.10, (0.101, 0.11), (0.102, 0.09)))
     assert bad == {"correct_lowers": {0.05: False, 0.5: False}, "wrong_less_at_low": False}
 
