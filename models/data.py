@@ -184,10 +184,10 @@ class TrainSet(torch.utils.data.Dataset):
     by one factor, log-uniform in [1/max, max] (after any `pose_noise`; the losses keep the true
     poses). Such a cost volume agrees with a depth that many times the truth, and the hint, made
     with the true poses, is what says so. Why: on 4 of the 7-Scenes dev keyframes the images
-    agree with a depth 1.18-1.38x the truth, with the epipolar geometry right and only the
-    baselines' length off (README, "Source poses checked against the images"), and scaling each
-    hinted prediction to the map mends them (`--map-scale`); whole-network pose noise taught the
-    network to distrust matching everywhere and cost the rendered rooms. No-hint samples keep
+    agree with a depth 1.18-1.38x the truth; on two of them (183, 193) the epipolar geometry is
+    right and only the baselines' length off (README, "Source poses checked against the images"),
+    and scaling each hinted prediction to the map mends them (`--map-scale`); whole-network pose
+    noise taught the network to distrust matching everywhere and cost the rendered rooms. No-hint samples keep
     their poses: without a hint nothing in the sample says the scale is off. Off by default."""
 
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
