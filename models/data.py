@@ -187,8 +187,9 @@ class TrainSet(torch.utils.data.Dataset):
     agree with a depth 1.18-1.38x the truth; on two of them (183, 193) the epipolar geometry is
     right and only the baselines' length off (README, "Source poses checked against the images"),
     and scaling each hinted prediction to the map mends them (`--map-scale`); whole-network pose
-    noise taught the network to distrust matching everywhere and cost the rendered rooms. No-hint samples keep
-    their poses: without a hint nothing in the sample says the scale is off. Off by default."""
+    noise taught the network to distrust matching everywhere and cost the rendered rooms.
+    No-hint samples keep their poses: without a hint nothing in the sample says the scale is
+    off. Off by default."""
 
     def __init__(self, seqs: list[TrainSequence], n_sources: int, augment: bool = True,
                  hint_mix=(1.0, 0.0, 0.0), seed: int = 0, samples: Optional[list] = None,
