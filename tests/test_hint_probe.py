@@ -68,7 +68,7 @@ def test_flat_matching_loses_what_matching_gives(probe):
     same keyframes."""
     c = probe["cases"]
     assert c["flat matching"]["frames"] == c["no hint"]["frames"]
-    assert c["flat matching"]["abs_rel"] > 1.25 * c["no hint"]["abs_rel"]     # shipped: 1.51x (photo textures), 1.72x (procedural)
+    assert c["flat matching"]["abs_rel"] > 1.25 * c["no hint"]["abs_rel"]     # step-3978 model: 1.51x (photo textures), 1.72x (procedural)
 
 
 def test_off_scale_poses_move_the_depth_their_way(probe):
@@ -78,8 +78,9 @@ def test_off_scale_poses_move_the_depth_their_way(probe):
     c, none = probe["cases"], probe["cases"]["no hint"]
     far, near = c["poses x1.3"], c["poses ÷1.3"]
     assert far["frames"] == near["frames"] == none["frames"]
-    # shipped int8, 2026-12-25, `eval hints --pose-scale 1.3` on room 27182 (40 frames): scale
-    # 0.933 -> 1.126 / 0.745, Abs Rel .0875 -> .157 / .253
+    # `eval hints --pose-scale 1.3` on room 27182 (40 frames), int8, 2026-12-25: shipped scale
+    # 0.938 -> 1.131 / 0.750, Abs Rel .0836 -> .156 / .246; step-3978 model 0.933 -> 1.126 / 0.745,
+    # .0875 -> .157 / .253
     assert far["scale_pred_over_gt"] > 1.08 * none["scale_pred_over_gt"]
     assert near["scale_pred_over_gt"] < none["scale_pred_over_gt"] / 1.08
     assert min(far["abs_rel"], near["abs_rel"]) > none["abs_rel"]
