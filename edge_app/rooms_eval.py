@@ -3,7 +3,7 @@
 The 7-Scenes dev frames are 15 keyframes of one kitchen, and on 4 of them the poses disagree with
 the images (`edge-app eval consistency`). The generator's rooms have exact poses and depth, so
 they show what the model does where matching is reliable; one room is not enough to judge by
-(on seed 27182 the shipped model looked fine with hints, on four others it did not). Each seed
+(on seed 27182 the step-3978 model looked fine with hints, on four others it did not). Each seed
 is rendered like a validation room (`sim.rooms.render_scenes`: the seed's own camera speed, 10
 fps) at the model's input size. It is then scored by the single-dataset code (`evaluate_modes`,
 `probe_hints`), so a room's row equals `eval model / eval hints --dataset` on its folder. Seeds

@@ -112,7 +112,7 @@ def test_pairwise_scales_find_the_segment_whose_relative_poses_are_wrong(room):
 
 def test_7scenes_dev_keyframes_whose_images_disagree_with_their_poses(seven_scenes_path):
     """Measured 2026-12-17: on 4 of the 15 dev keyframes the sources agree on a depth 1.18-1.38x
-    the ground truth; the shipped model predicts 1.11-1.44x too far on those same frames."""
+    the ground truth; the step-3978 model predicts 1.11-1.44x too far on those same frames."""
     from edge_app.datasets import open_sequence
     res = check_consistency(open_sequence(seven_scenes_path))
     assert len(res["keyframes"]) == 15
