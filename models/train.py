@@ -487,12 +487,14 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     deadline = t_start + a.hours * 3600
 
-    def attach_hints() -> bool:
+    def attach_hints(refresh: bool = False) -> bool:
         """Hints for every sequence from the network as it was when the hint stage started
-        (its predictions are cached per sequence, so a chunk that runs out of time resumes)."""
+        (its predictions are cached per sequence, so a chunk that runs out of time resumes).
+        `--hints-from` serves the stage's first hints only: a refresh (`refresh`) is made from
+        the network of then, which the other run never had."""
         from .hints import hints_for_sequences
         hdir = a.out / f"hints_step{state['hints']}"
-        if a.hints_from is not None and not hdir.exists():
+        if a.hints_from is not None and not hdir.exists() and not refresh:
             reuse_hints(a.hints_from, state["hints"], a.out, net, log)
         if not hints_for_sequences(net_at_hint_start(), hinted_seqs(), hdir, dev, log=log, deadline=deadline):
             return False
@@ -571,7 +573,7 @@ def main(argv=None) -> int:
             if (state["hints"] is None and state["step"] >= a.hint_from) or stale:
                 state["hints"] = state["step"]
                 checkpoint(" (hints refreshed)" if stale else " (hint stage starts)")
-                hints_ready = attach_hints()
+                hints_ready = attach_hints(refresh=stale)
                 batches = None                              # the samples change: a new loader
                 if not hints_ready:
                     break

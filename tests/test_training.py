@@ -647,7 +647,7 @@ def test_a_compact_file_keeps_a_run_that_resumes_from_it(synth_root, tmp_path):
 def test_hints_from_another_run_made_by_the_same_weights_are_reused_and_others_refused(synth_root, tmp_path):
     """`--hints-from RUN`: a run whose network at its hint start is, weight for weight, the one that
     made RUN's hints takes them instead of making them; a different network is refused, and so
-    is a hint file made for another length of its sequence."""
+    is a hint file made for another length of its sequence; a later refresh makes its own."""
     from models.hints import hints_for_sequences
     from models.network import CONFIGS, DoubleTake
     from models.recover import restart_checkpoint
@@ -672,6 +672,10 @@ def test_hints_from_another_run_made_by_the_same_weights_are_reused_and_others_r
     for f in sorted((first / "hints_step1").glob("*.npz")):
         assert (second / "hints_step1" / f.name).read_bytes() == f.read_bytes()
     assert torch.load(second / "last.pt", weights_only=False)["state"]["step"] == 2
+    # a refresh later in the run makes its hints from the network of then (the other run has none)
+    assert main(common[:-1] + ["3", "--hint-refresh-every", "1", "--out", str(second), "--hints-from", str(first)]) == 0
+    assert sorted(f.name for f in (second / "hints_step2").glob("*.npz")) == sorted(
+        f.name for f in (first / "hints_step1").glob("*.npz"))
 
     other = tmp_path / "other"
     start_from({k: (v + 1e-3 if k == "heads.3.weight" else v) for k, v in made.items()}, other)
