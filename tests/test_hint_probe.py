@@ -45,10 +45,12 @@ def test_hints_reach_the_model(probe):
 def test_the_shipped_model_shows_the_hint_effect_issue_4_asks_for(probe):
     """Issue 4: a correct hint lowers the error (at both confidences), and a wrong hint hurts less
     at low confidence than at high. On this room (27182, fixed before the model was chosen) the
-    shipped model (2026-12-25, run N's weight average) does both: correct .0753 / .0757 against
-    .0836 without a hint, wrong .0804 at 0.05 against .0833 at 0.5 (int8, AMD EPYC). Over the
-    five unseen rooms of `eval hints --rooms` it does in 4/5 and 3/5 rooms (correct at 0.05 /
-    0.5) and 5/5 (wrong); the step-3978 model before it in 2/5, 0/5 and 5/5 (README)."""
+    shipped model (2026-12-25, run N's weight average) does both: correct .0748 / .0754 against
+    .0853 without a hint, wrong .0794 at 0.05 against .0819 at 0.5 (int8, AMD EPYC); the
+    step-3978 model fails at 0.5 (correct .0899 against .0895). Over the five unseen rooms of
+    `eval hints --rooms` (rendered like validation rooms, so 27182 differs from this render) it
+    does in 4/5 and 3/5 rooms (correct at 0.05 / 0.5) and 5/5 (wrong); the step-3978 model in
+    2/5, 0/5 and 5/5 (README)."""
     from edge_app.hint_probe import hint_effect
     assert hint_effect(probe) == {"correct_lowers": {0.05: True, 0.5: True}, "wrong_less_at_low": True,
                                   "hint_mends_poses": {0.05: True, 0.5: True}}
@@ -57,7 +59,8 @@ def test_the_shipped_model_shows_the_hint_effect_issue_4_asks_for(probe):
 def test_a_correct_hint_takes_back_a_fifth_of_what_off_scale_poses_add(probe):
     """With the sources' baselines x and ÷ 1.3, the correct hint at confidence 0.5 removes at least
     a fifth of the error the poses add: what `--baseline-noise` trained into the shipped model
-    (room 27182: 32 %, the step-3978 model 10 %; five rooms: 22-36 % against 5-13 %)."""
+    (this room: 32 %, the step-3978 model 11 %; the five rooms of `eval hints --rooms`: 22-36 %
+    against 5-13 %)."""
     base, off = probe["cases"]["no hint"]["abs_rel"], probe["off_scale"]
     assert (off["none"] - off["correct"][0.5]) / (off["none"] - base) > 0.2
 
@@ -78,7 +81,7 @@ def test_off_scale_poses_move_the_depth_their_way(probe):
     c, none = probe["cases"], probe["cases"]["no hint"]
     far, near = c["poses x1.3"], c["poses ÷1.3"]
     assert far["frames"] == near["frames"] == none["frames"]
-    # `eval hints --pose-scale 1.3` on room 27182 (40 frames), int8, 2026-12-25: shipped scale
+    # `eval hints --rooms --pose-scale 1.3`, its render of room 27182, int8, 2026-12-25: shipped scale
     # 0.938 -> 1.131 / 0.750, Abs Rel .0836 -> .156 / .246; step-3978 model 0.933 -> 1.126 / 0.745,
     # .0875 -> .157 / .253
     assert far["scale_pred_over_gt"] > 1.08 * none["scale_pred_over_gt"]
