@@ -17,6 +17,22 @@ MAP_SCALE_HELP = ("multiply each hinted prediction by its median ratio to the hi
                   "source poses put it at the wrong scale comes out at the map's (the session's own map keeps the "
                   "model's own depth, a revisit's stored map takes the scaled one; edge_app.map_scale; not in the "
                   "paper, off by default)")
+HINT_MIN_CONF_HELP = ("incremental mode: no hint where the map's weight (confidence) is below this TSDF weight; "
+                      "default DESIGN.md's 0.025 (one observation at full confidence); lower gives more pixels a "
+                      "hint from fewer observations (README \"A hint that repeats the prediction\")")
+
+
+def _hint_threshold(text: str) -> float:
+    """argparse type of --hint-min-confidence: a TSDF weight in [0, 1]."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"a map weight in [0, 1], got {text!r}")
+    return v
+
+
 REFINE_POSES_HELP = ("check each source's pose relative to the keyframe against the images (ORB, epipolar) and, "
                      "where they disagree, refine it: pnp (the default) against the source's own predicted depth, "
                      "or epipolar (rotation and direction from the matches); the keyframes' own poses stay as "
@@ -141,6 +157,7 @@ def cmd_run(args) -> int:
                               relocalise=not args.same_world, marker=marker, landmarks=not args.no_landmarks,
                               align_in_line=args.align_in_line, revise_in_line=args.revise_in_line,
                               refine_poses=args.refine_poses, map_scale=args.map_scale,
+                              hint_min_confidence=args.hint_min_confidence,
                               on_keyframe=None if sender is None else
                               (lambda kf: sender.update(kf.depth_hw, kf.K_33)))
     finally:
@@ -246,9 +263,10 @@ def cmd_eval_model(args) -> int:
     from .depth_model import DepthModel
     from .model_eval import evaluate_modes, format_modes_table
     model = DepthModel(args.model, args.precision, threads=args.threads)
-    if args.record and (args.hint_band or args.refine_poses or args.map_scale):
-        raise ValueError("--record stores the default pipeline's figures: leave --hint-band, --refine-poses "
-                         "and --map-scale out")
+    if args.record and (args.hint_band or args.refine_poses or args.map_scale
+                        or args.hint_min_confidence is not None):
+        raise ValueError("--record stores the default pipeline's figures: leave --hint-band, --refine-poses, "
+                         "--map-scale and --hint-min-confidence out")
     if args.rooms is not None:
         if args.record or args.consistency or args.keep or args.frames:
             raise ValueError("--record, --consistency, --keep and --frames take one --dataset, not --rooms "
@@ -257,18 +275,21 @@ def cmd_eval_model(args) -> int:
         res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
             model, seeds, root, args.modes.split(","), args.room_frames,
             progress=None if args.quiet else frame_bar, log=_log(args), hint_band_px=args.hint_band,
-            refine_poses=args.refine_poses, map_scale=args.map_scale))
+            refine_poses=args.refine_poses, map_scale=args.map_scale, hint_min_confidence=args.hint_min_confidence))
         print(format_rooms_modes_table(res))
         _write_json(args.json, res)
         return 0
     seq = open_sequence(args.dataset)
     results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else frame_bar,
                              frames=args.frames, out_dir=args.keep, hint_band_px=args.hint_band,
-                             refine_poses=args.refine_poses, map_scale=args.map_scale)
+                             refine_poses=args.refine_poses, map_scale=args.map_scale,
+                             hint_min_confidence=args.hint_min_confidence)
     print(format_modes_table(results, title=f"{model.model_id} on {args.dataset}"
                              + (f", hints withheld within {args.hint_band} px of depth edges" if args.hint_band else "")
                              + (f", source poses refined ({args.refine_poses})" if args.refine_poses else "")
-                             + (", hinted predictions scaled to the map" if args.map_scale else "")))
+                             + (", hinted predictions scaled to the map" if args.map_scale else "")
+                             + (f", incremental hints from map weights >= {args.hint_min_confidence:g}"
+                                if args.hint_min_confidence is not None else "")))
     if args.refine_poses:
         outcome = lambda r: ", ".join(f"{k} {v}" for k, v in r.get("source_poses", {}).items())
         print("source poses: " + "; ".join(f"{r['mode']}: {outcome(r)}" for r in results))
@@ -292,7 +313,8 @@ def cmd_eval_model(args) -> int:
         extra = {"consistency": {"flagged": cons["flagged"], "geometry_abs_rel": cons["geometry_abs_rel"],
                                  "split": split}}
     _write_json(args.json, {"model": model.model_id, "dataset": str(args.dataset), "hint_band_px": args.hint_band,
-                            "refine_poses": args.refine_poses, "map_scale": args.map_scale, "results": results, **extra})
+                            "refine_poses": args.refine_poses, "map_scale": args.map_scale,
+                            "hint_min_confidence": args.hint_min_confidence, "results": results, **extra})
     if args.record:
         from .model_eval import record_in_manifest
         key = record_in_manifest(args.model, args.record, args.precision, results, str(args.dataset))
@@ -569,6 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help=REFINE_POSES_HELP)
     p.add_argument("--map-scale", action="store_true", help=MAP_SCALE_HELP)
+    p.add_argument("--hint-min-confidence", type=_hint_threshold, default=None, help=HINT_MIN_CONF_HELP)
     p.add_argument("--consistency", action="store_true",
                    help="also score each mode separately over the keyframes whose images agree with the "
                         "ground truth and poses and over those `eval consistency` flags")
@@ -637,6 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-poses", nargs="?", const="pnp", choices=REFINE_POSES_METHODS, default=None,
                    help=REFINE_POSES_HELP)
     p.add_argument("--map-scale", action="store_true", help=MAP_SCALE_HELP)
+    p.add_argument("--hint-min-confidence", type=_hint_threshold, default=None, help=HINT_MIN_CONF_HELP)
     p.add_argument("--same-world", action="store_true",
                    help="revisit: the poses are already in the stored map's world frame (e.g. a replay of the "
                         "sequence that built it): skip relocalisation, hints from the first keyframe")

@@ -13,6 +13,14 @@ none, and is hurt less by a wrong hint at low confidence than at high confidence
 hints are not used here: their quality depends on the model's own earlier predictions, which is
 what `edge-app eval model` measures.
 
+The "own" cases give each keyframe its own no-hint prediction back as the hint, at each
+confidence: a hint that says nothing the cost volume has not said. A model that reads hints
+as evidence leaves its depth where it was; "own_shift" is the mean over keyframes of the
+median ratio of that depth to the no-hint depth (no ground truth involved). Why: the model
+shipped on 2026-12-25 moved 2-3 % nearer there, and on a dataset where a model is too far
+(the 7-Scenes dev frames) that shift alone lowers the error, which a hinted mode then counts
+as the hint's gain (README, "A hint that repeats the prediction").
+
 With `flat=True` one more case, "flat matching", predicts each keyframe without a hint and with
 the current frame itself as every source, at its own pose: every plane matches equally, so the
 depth is what the network falls back on where matching says nothing (the reference against
@@ -58,7 +66,7 @@ def _scaled_names(pose_scale: float, confidences: Sequence[float]) -> list[tuple
 
 def case_names(confidences: Sequence[float] = DEFAULT_CONFIDENCES, flat: bool = False,
                pose_scale: Optional[float] = None) -> list[str]:
-    return (["no hint"] + [f"{kind} @ {c:g}" for kind in ("correct", "far", "near") for c in confidences]
+    return (["no hint"] + [f"{kind} @ {c:g}" for kind in ("correct", "far", "near", "own") for c in confidences]
             + ([FLAT] if flat else [])
             + ([n for n, _, _ in _scaled_names(pose_scale, confidences)] if pose_scale else []))
 
@@ -103,27 +111,36 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
         raise ValueError(f"confidences must be in (0, 1], got {list(confidences)}")
     names = case_names(confidences, flat, pose_scale)
     per: dict[str, list] = {n: [] for n in names}
+    shift: dict[float, list] = {c: [] for c in confidences}
     for f, prep, feats, T, src_feats, src_poses in keyframes_with_sources(seq, model, frames, progress):
         gt_out = _at_output(f.depth_hw, model.output_wh)
         has = (gt_out > 0).astype(np.float32)
+        own = model.predict(prep, feats, src_feats, T, src_poses, None, None).astype(np.float32)
         hints = [(None, None)] + [(gt_out * s, has * np.float32(c))
                                   for s in (1.0, wrong_scale, 1.0 / wrong_scale) for c in confidences]
+        hints += [(own, np.full_like(own, c)) for c in confidences]
         runs = [(src_feats, src_poses, hd, hc) for hd, hc in hints]
         if flat:
             runs.append(([feats] * len(src_feats), [T] * len(src_poses), None, None))
         for _, factor, c in _scaled_names(pose_scale, confidences) if pose_scale else []:
             runs.append((src_feats, list(scale_baselines(T, np.stack(src_poses), factor)),
                          *((None, None) if c is None else (gt_out, has * np.float32(c)))))
+        preds = {}
         for name, (sf, sp, hd, hc) in zip(names, runs, strict=True):
-            pred = model.predict(prep, feats, sf, T, sp, hd, hc)
+            preds[name] = pred = own if name == "no hint" else model.predict(prep, feats, sf, T, sp, hd, hc)
             m = depth_metrics(f.depth_hw, pred)
             if m is not None:
                 per[name].append(m)
+        if depth_metrics(f.depth_hw, own) is not None:      # the keyframes the cases are scored on
+            ok = own > 0
+            for c in confidences:
+                shift[c].append(float(np.median(preds[f"own @ {c:g}"][ok] / own[ok])))
     if not per["no hint"]:
         raise ValueError("no keyframe with sources and valid ground truth to probe")
     cases = {k: mean_metrics(v) for k, v in per.items()}
     wrong = {c: 0.5 * (cases[f"far @ {c:g}"]["abs_rel"] + cases[f"near @ {c:g}"]["abs_rel"]) for c in confidences}
-    out = {"cases": cases, "wrong": wrong, "keyframes": cases["no hint"]["frames"], "wrong_scale": wrong_scale,
+    out = {"cases": cases, "wrong": wrong, "own_shift": {c: float(np.mean(v)) for c, v in shift.items()},
+           "keyframes": cases["no hint"]["frames"], "wrong_scale": wrong_scale,
            "confidences": list(confidences), "model": model.model_id}
     if pose_scale:
         def both(c):
@@ -166,6 +183,10 @@ def format_probe_table(res: dict) -> str:
                      f"{m['a25']:7.2f} {m['scale_pred_over_gt']:6.3f}")
     for c, v in res["wrong"].items():
         lines.append(f"{'wrong @ ' + format(c, 'g'):{w}s} {v:8.4f} {100 * (v / base - 1):+7.1f}%   (mean of far and near)")
+    if "own_shift" in res:
+        lines.append("own = the keyframe's own no-hint depth as the hint; it moves that depth x "
+                     + ", ".join(f"{v:.3f} at {c:g}" for c, v in res["own_shift"].items())
+                     + " (median ratio; 1 = a hint that repeats the prediction changes nothing)")
     if "off_scale" in res:
         off = res["off_scale"]
         lines.append(f"{'poses off':{w}s} {off['none']:8.4f} {100 * (off['none'] / base - 1):+7.1f}%   "

@@ -23,12 +23,13 @@ ORDER = ("no-hint", "incremental", "revisit", "offline")
 
 def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, out_dir=None,
                    hint_band_px: int = 0, refine_poses: Optional[str] = None,
-                   map_scale: bool = False) -> list[dict]:
+                   map_scale: bool = False, hint_min_confidence: Optional[float] = None) -> list[dict]:
     """[{"mode", "mean" (metrics), "per_keyframe" (metrics with frame_id), "per_keyframe_ms"
     (median), "stages_ms", "hint_coverage", "keyframes"}] in the order of `modes`.
     `hint_band_px`: the hint renderer's silhouette band (`TsdfMap.render`; 0 = the paper's).
     `refine_poses`: "pnp" or "epipolar" to check and refine the source poses (`run_session`).
-    `map_scale`: scale each hinted prediction to its hint (`run_session`, `edge_app.map_scale`)."""
+    `map_scale`: scale each hinted prediction to its hint (`run_session`, `edge_app.map_scale`).
+    `hint_min_confidence`: incremental mode's hint threshold (`run_session`; None: DESIGN.md's 0.025)."""
     from sim.camera import SimulatedCamera
 
     modes = list(modes)
@@ -41,7 +42,8 @@ def evaluate_modes(seq, model: DepthModel, modes, progress=None, frames=None, ou
         for mode in modes:
             s = run_session(SimulatedCamera(seq, stop=frames), model, mode, "eval", root / mode, store,
                             ground_truth=seq, progress=progress, log=lambda *a: None, relocalise=False,
-                            hint_band_px=hint_band_px, refine_poses=refine_poses, map_scale=map_scale)
+                            hint_band_px=hint_band_px, refine_poses=refine_poses, map_scale=map_scale,
+                            hint_min_confidence=hint_min_confidence)
             res.append({"mode": mode, "mean": s["metrics"], "per_keyframe": s["per_frame_metrics"],
                         "keyframes": s["predicted"],
                         "per_keyframe_ms": s["per_keyframe_ms"]["median"], "stages_ms": s["stages_ms"],

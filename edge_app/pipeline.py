@@ -135,7 +135,10 @@ class DepthPipeline:
                  keep_keyframes: bool = False, hint_band_px: int = 0, aligner=None, marker=None,
                  stored_markers: Optional[dict] = None, landmarks=None, landmarks_alongside: bool = True,
                  revise_in_line: bool = False, pose_refiner=None, map_scale: Optional[MapScaleConfig] = None,
-                 hints_from_elsewhere: bool = False):
+                 hints_from_elsewhere: bool = False, hint_min_confidence: Optional[float] = None):
+        hint_min_confidence = HINT_MIN_CONFIDENCE if hint_min_confidence is None else float(hint_min_confidence)
+        if not 0.0 <= hint_min_confidence <= 1.0:
+            raise ValueError(f"hint_min_confidence must be a TSDF weight in [0, 1], got {hint_min_confidence}")
         if mode not in MODES or mode == "offline":
             raise ValueError(f"streaming mode must be one of {[m for m in MODES if m != 'offline']}, "
                              f"got {mode!r} (offline runs through run_offline)")
@@ -147,6 +150,7 @@ class DepthPipeline:
         self.keep_keyframes = keep_keyframes
         self.kept: list[_KF] = []
         self.hint_band_px = hint_band_px
+        self.hint_min_confidence = hint_min_confidence  # incremental: weaker voxels give no hint
         self.decay = REVISIT_CONFLICT_DECAY if mode == "revisit" else 1.0
         if aligner is not None and mode != "revisit":
             raise ValueError("an aligner is only used in revisit mode")
@@ -274,7 +278,7 @@ class DepthPipeline:
             src_poses, src_feats = [p for p, _ in sources], [x.feats_chw for _, x in sources]
             kf = self._predict(frame.frame_id, prep, feats, T, src_feats, src_poses,
                                hint=self.mode != "no-hint" and self.map_T_session is not None,
-                               min_conf=HINT_MIN_CONFIDENCE if self.mode == "incremental" or self.relocalisation_failed
+                               min_conf=self.hint_min_confidence if self.mode == "incremental" or self.relocalisation_failed
                                else 0.0, t=t)
             item.depth_hw, item.K_33 = kf.depth_hw, kf.K_33     # for the keyframes that take it as a source
             self._fuse(kf, t, redo=(prep, feats, src_feats, src_poses))

@@ -68,7 +68,7 @@ def room_datasets(model: DepthModel, seeds: Sequence[int], root, frames: int = R
 def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequence[str],
                    room_frames: int = ROOM_FRAMES, progress=None, log: Callable = print,
                    hint_band_px: int = 0, refine_poses: Optional[str] = None,
-                   map_scale: bool = False) -> dict:
+                   map_scale: bool = False, hint_min_confidence: Optional[float] = None) -> dict:
     """{"rooms": [{"seed", "path", "results" (as `evaluate_modes`)}], "modes", "summary": {mode:
     {"abs_rel" (mean over rooms), "change_pct" (mean over rooms of the change against no hint,
     when no-hint was run), "better" (rooms where it beat no hint)}}}."""
@@ -78,7 +78,8 @@ def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequenc
     for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log)):
         rooms.append({"seed": seed, "path": str(path),
                       "results": evaluate_modes(open_sequence(path), model, modes, progress=progress,
-                                                hint_band_px=hint_band_px, refine_poses=refine_poses, map_scale=map_scale)})
+                                                hint_band_px=hint_band_px, refine_poses=refine_poses, map_scale=map_scale,
+                                                hint_min_confidence=hint_min_confidence)})
     summary = {}
     for i, mode in enumerate(modes):
         rel = np.array([r["results"][i]["mean"]["abs_rel"] for r in rooms])
@@ -90,7 +91,8 @@ def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequenc
             s["better"] = int(np.sum(rel < base))
         summary[mode] = s
     return {"model": model.model_id, "modes": list(modes), "room_frames": room_frames, "rooms": rooms,
-            "hint_band_px": hint_band_px, "refine_poses": refine_poses, "map_scale": map_scale, "summary": summary}
+            "hint_band_px": hint_band_px, "refine_poses": refine_poses, "map_scale": map_scale,
+            "hint_min_confidence": hint_min_confidence, "summary": summary}
 
 
 def format_rooms_modes_table(res: dict) -> str:
@@ -146,7 +148,9 @@ def format_rooms_probe_table(res: dict) -> str:
     confidence; then the mean change and how many rooms show what issue 4 asks of the Hint MLP."""
     confs = res["confidences"]
     off = "pose_scale" in res
+    own = all(f"own @ {c:g}" in r["cases"] for r in res["rooms"] for c in confs)
     cols = ([f"correct {c:g}" for c in confs] + [f"wrong {c:g}" for c in confs]
+            + ([f"own {c:g}" for c in confs] if own else [])
             + (["poses off"] + [f"off+hint {c:g}" for c in confs] if off else []))
     head = f"{'room':>8s} {'kf':>3s} {'no hint':>8s}" + "".join(f" {c:>11s}" for c in cols)
     lines = [f"hint response of {res['model']} on {len(res['rooms'])} unseen rooms ({res['room_frames']} frames "
@@ -157,6 +161,8 @@ def format_rooms_probe_table(res: dict) -> str:
         base = r["cases"]["no hint"]["abs_rel"]
         ch = [100 * (r["cases"][f"correct @ {c:g}"]["abs_rel"] / base - 1) for c in confs]
         ch += [100 * (r["wrong"][c] / base - 1) for c in confs]
+        if own:
+            ch += [100 * (r["cases"][f"own @ {c:g}"]["abs_rel"] / base - 1) for c in confs]
         if off:
             ch += [100 * (v / base - 1) for v in (r["off_scale"]["none"], *(r["off_scale"]["correct"][c] for c in confs))]
         changes.append(ch)
@@ -168,6 +174,10 @@ def format_rooms_probe_table(res: dict) -> str:
     lines.append("issue 4's hint effect, rooms that show it: a correct hint lowers the error "
                  + ", ".join(f"{p['correct_lowers'][c]}/{n} at {c:g}" for c in confs)
                  + f"; a wrong hint hurts less at {min(confs):g} than at {max(confs):g}: {p['wrong_less_at_low']}/{n}")
+    if own:
+        lines.append("own = the room's own no-hint depth as the hint (it says nothing new); it moves that depth x "
+                     + ", ".join(f"{np.mean([r['own_shift'][c] for r in res['rooms']]):.3f} at {c:g}" for c in confs)
+                     + " (mean over rooms of the median ratio)")
     if off:
         lines.append(f"poses off = source baselines x and ÷ {res['pose_scale']:g} (mean), no hint; off+hint: the same "
                      "with the correct hint; rooms where that hint lowers their error: "

@@ -85,7 +85,8 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
                 ground_truth=None, save_every_s: float = 30.0, progress=None, log=print,
                 hint_band_px: int = 0, on_keyframe=None, relocalise: bool = True, marker=None,
                 landmarks: bool = True, align_in_line: bool = False, revise_in_line: bool = False,
-                refine_poses: Optional[str] = None, map_scale: bool = False) -> dict:
+                refine_poses: Optional[str] = None, map_scale: bool = False,
+                hint_min_confidence: Optional[float] = None) -> dict:
     """Run `frames` (an iterable of Frame; `len()` used for progress when it has one) through
     the pipeline in `mode`, write the outputs into `out_dir` and save the map as `location`
     (None: the map is not stored; revisit needs a location).
@@ -114,6 +115,9 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     (`edge_app.source_poses`; stage "source_poses").
     `map_scale`: multiply each hinted prediction by its median ratio to the hint before it is
     written or fused (`edge_app.map_scale`, not in the paper; stage "map_scale").
+    `hint_min_confidence`: incremental mode renders no hint where the map's weight is below it
+    (None: DESIGN.md §3's 0.025, `pipeline.HINT_MIN_CONFIDENCE`; README "A hint that repeats the
+    prediction").
     `ground_truth`: a SequenceReader with depth to score against (None: no metrics.json).
     `on_keyframe(kf)`: called with every predicted keyframe as it comes (e.g. the serial link).
     Returns the summary written to timings.json (plus "metrics" and "per_frame_metrics" when scored)."""
@@ -214,7 +218,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
         pipe = DepthPipeline(model, mode, tsdf=tsdf, hint_band_px=hint_band_px, aligner=aligner, marker=anchor,
                              stored_markers=stored_markers if relocalise else None, landmarks=builder,
                              landmarks_alongside=not align_in_line, revise_in_line=revise_in_line,
-                             pose_refiner=refiner, map_scale=scaler)
+                             pose_refiner=refiner, map_scale=scaler, hint_min_confidence=hint_min_confidence)
         reloc_wall_s = None
 
         def drain(at_end: bool = False) -> None:
@@ -300,7 +304,7 @@ def run_session(frames, model: DepthModel, mode: str, location: str, out_dir, st
     summary = {**pipe.stats.summary(), **extra, "mode": mode, "model": model.model_id, "location": location,
                "map": saved, "wall_s": round(time.perf_counter() - t_start, 2),
                "rss_mb_blocks": rss, "rss_mb_after_save_and_mesh": round(rss_mb(), 1),
-               "tsdf_blocks": tsdf.num_blocks,
+               "tsdf_blocks": tsdf.num_blocks, "hint_min_confidence": pipe.hint_min_confidence,
                "mesh": str(out / "mesh.ply"), "mesh_triangles": len(mesh.triangles)}
     if ground_truth is not None:
         from .evaluate import depth_result_to_json, evaluate_depth

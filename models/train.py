@@ -118,10 +118,11 @@ def forward(net: DoubleTake, b: dict):
                b["hint_depth"], b["hint_conf"])
 
 
-def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float):
+def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float, target=None):
     """`--keep-no-hint`: the ground-truth losses on the batch's hinted samples, plus `weight` times
     the mean squared difference between the finest log depth and the teacher's on its samples
-    without a hint (the teacher sees the same augmented input)."""
+    without a hint (the teacher sees the same augmented input; `target`: that log depth when
+    `self_hinted` has already made it)."""
     none = torch.as_tensor(b["hint_kind"], device=outs[-1].device) == HINT_NONE
     loss, parts = outs[-1].new_zeros(()), {}
     if (~none).any():
@@ -130,12 +131,45 @@ def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float):
                                  b["src_gt"][~none], b["world_T_src"][~none])
     keep = outs[-1].new_zeros(())
     if none.any():
-        with torch.no_grad():
-            target = forward(teacher, {k: (v[none] if torch.is_tensor(v) and v.shape[:1] == none.shape else v)
-                                       for k, v in b.items()})[-1]
+        if target is None:
+            target = teacher_no_hint(teacher, b, none)
         keep = ((outs[-1][none] - target) ** 2).mean()
     parts["keep"] = float(keep.detach())
     return loss + weight * keep, parts
+
+
+@torch.no_grad()
+def teacher_no_hint(teacher: DoubleTake, b: dict, none: torch.Tensor) -> torch.Tensor:
+    """The teacher's finest log depth on the batch's samples `none` (a mask), without a hint."""
+    sub = {k: (v[none] if torch.is_tensor(v) and v.shape[:1] == none.shape else v) for k, v in b.items()}
+    sub["hint_depth"], sub["hint_conf"] = torch.zeros_like(sub["hint_depth"]), torch.zeros_like(sub["hint_conf"])
+    return forward(teacher, sub)[-1]
+
+
+SELF_HINT_CONF = (0.02, 0.6)    # confidence range of `--self-hints` (training hints: median 0.04-0.09, p95 0.4-0.5)
+
+
+def self_hinted(b: dict, teacher: DoubleTake, share: float, rng: np.random.Generator):
+    """`--self-hints`: (the batch with `share` of its no-hint samples given the teacher's own no-hint
+    depth as their hint, at one confidence per sample log-uniform in `SELF_HINT_CONF`; the
+    teacher's no-hint log depth of all no-hint samples, their target in `held_no_hint_loss`, or
+    None without any). They stay no-hint samples for the loss: a hint that repeats what the
+    network would predict tells it nothing, so the depth must not move. Why: hinted with its own
+    prediction, the model of 2026-12-25 moved its depth 2-3 % nearer and lost 13-33 % Abs Rel on a
+    rendered room (README "A hint that repeats the prediction")."""
+    none = torch.as_tensor(b["hint_kind"], device=b["gt"].device) == HINT_NONE
+    if not none.any():
+        return b, None
+    target = teacher_no_hint(teacher, b, none)
+    pick = torch.from_numpy(rng.random(int(none.sum())) < share).to(none.device)
+    if pick.any():
+        b = dict(b)
+        idx = torch.nonzero(none).flatten()[pick]
+        conf = np.exp(rng.uniform(*np.log(SELF_HINT_CONF), int(pick.sum()))).astype(np.float32)
+        b["hint_depth"], b["hint_conf"] = b["hint_depth"].clone(), b["hint_conf"].clone()
+        b["hint_depth"][idx] = torch.exp(target[pick]).to(b["hint_depth"].dtype)
+        b["hint_conf"][idx] = torch.from_numpy(conf).to(b["hint_conf"])[:, None, None, None]
+    return b, target
 
 
 def depth_errors(pred, gt) -> dict:
@@ -335,6 +369,10 @@ def main(argv=None) -> int:
     ap.add_argument("--keep-no-hint", type=float, default=0.0, metavar="W",
                     help="--train-only all: samples without a hint learn the starting network's log depth "
                          "(weight W on the squared difference) instead of the ground truth; 0 = off (see above)")
+    ap.add_argument("--self-hints", type=float, default=0.0, metavar="SHARE",
+                    help="with --keep-no-hint: give that share of the no-hint samples the teacher's own no-hint "
+                         "depth as a hint (confidence log-uniform in 0.02-0.6), still learning that same depth: "
+                         "a hint that repeats the prediction must not move it; 0 = off (self_hinted)")
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--ckpt-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
@@ -366,6 +404,10 @@ def main(argv=None) -> int:
         raise SystemExit(f"--keep-no-hint: a weight >= 0, got {a.keep_no_hint}")
     if a.keep_no_hint and a.train_only != "all":
         raise SystemExit("--keep-no-hint is for --train-only all (the Hint MLP fine-tune has --keep-weight)")
+    if not 0.0 <= a.self_hints <= 1.0:
+        raise SystemExit(f"--self-hints: a share in [0, 1], got {a.self_hints}")
+    if a.self_hints and not a.keep_no_hint:
+        raise SystemExit("--self-hints needs --keep-no-hint (its target is the held network's no-hint depth)")
     if a.hints_from is not None and not a.hints_from.is_dir():
         raise SystemExit(f"--hints-from: {a.hints_from} is not a run folder")
     if not 0.0 <= a.ema < 1.0:
@@ -588,12 +630,15 @@ def main(argv=None) -> int:
                 batches = None
                 continue
             b = _batch_to(b, dev)
+            target = None
+            if a.self_hints:
+                b, target = self_hinted(b, teacher, a.self_hints, np.random.default_rng([a.seed, state["step"]]))
             outs = forward(net, b)
             if teacher is None:
                 loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"],
                                          b["world_T_src"])
             else:
-                loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint)
+                loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint, target)
             if hint_only:
                 x = hint_io["x"]
                 none = (x[:, 1:2] < 0).to(x.dtype)               # |hint - plane| is -1 where there is no hint

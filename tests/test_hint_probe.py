@@ -42,6 +42,28 @@ def test_hints_reach_the_model(probe):
     assert probe["wrong"][0.5] == pytest.approx(0.5 * (c["far @ 0.5"]["abs_rel"] + c["near @ 0.5"]["abs_rel"]))
 
 
+def test_a_hint_that_repeats_the_prediction_is_scored_and_its_shift_measured(room, probe):
+    """The "own" cases: each keyframe hinted with its own no-hint depth, on the same keyframes.
+    "own_shift" is the median ratio of that depth to the no-hint depth, here recomputed for the
+    first keyframe's, and it moves the depth less than a hint 25 % too near does. (The shipped
+    model moves x 0.98 on rendered rooms and on the 7-Scenes dev frames; README "A hint that
+    repeats the prediction".)"""
+    import numpy as np
+    from edge_app.hint_probe import keyframes_with_sources
+    c = probe["cases"]
+    assert c["own @ 0.05"]["frames"] == c["own @ 0.5"]["frames"] == c["no hint"]["frames"]
+    assert set(probe["own_shift"]) == {0.05, 0.5}
+    near = c["near @ 0.5"]["scale_pred_over_gt"] / c["no hint"]["scale_pred_over_gt"]
+    assert abs(np.log(probe["own_shift"][0.5])) < abs(np.log(near))
+    model = DepthModel(precision="int8")
+    f, prep, feats, T, sf, sp = next(keyframes_with_sources(room, model))
+    own = model.predict(prep, feats, sf, T, sp, None, None)
+    hinted = model.predict(prep, feats, sf, T, sp, own, np.full_like(own, 0.5))
+    one = probe_hints(room, model, confidences=(0.5,), frames=f.frame_id + 1)
+    assert one["keyframes"] == 1
+    assert one["own_shift"][0.5] == pytest.approx(float(np.median(hinted[own > 0] / own[own > 0])), rel=1e-6)
+
+
 def test_the_shipped_model_shows_the_hint_effect_issue_4_asks_for(probe):
     """Issue 4: a correct hint lowers the error (at both confidences), and a wrong hint hurts less
     at low confidence than at high. On this room (27182, fixed before the model was chosen) the

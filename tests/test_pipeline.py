@@ -289,6 +289,29 @@ def test_eval_model_hint_band_withholds_hints_at_depth_edges(room, model):
     assert band[2]["hint_coverage"] < plain[2]["hint_coverage"] and band[1]["hint_coverage"] < plain[1]["hint_coverage"]
 
 
+def test_hint_min_confidence_sets_which_map_weights_give_incremental_hints(room, model, tmp_path):
+    """`--hint-min-confidence`: a lower threshold than DESIGN.md's 0.025 gives more pixels an
+    incremental hint (the map is the same until the hints differ), 0.025 itself is the default;
+    the no-hint mode is not touched; a weight outside [0, 1] is refused by the pipeline and the CLI."""
+    from edge_app.model_eval import evaluate_modes
+    modes = ["no-hint", "incremental"]
+    plain, given, low = (evaluate_modes(room, model, modes, frames=30, **kw)
+                         for kw in ({}, {"hint_min_confidence": 0.025}, {"hint_min_confidence": 0.0}))
+    assert plain[1]["mean"] == given[1]["mean"] and plain[1]["hint_coverage"] == given[1]["hint_coverage"]
+    assert low[0]["mean"] == plain[0]["mean"] and low[0]["hint_coverage"] == 0
+    assert low[1]["hint_coverage"] > plain[1]["hint_coverage"] > 0
+    assert low[1]["mean"] != plain[1]["mean"]
+    with pytest.raises(ValueError, match="hint_min_confidence"):
+        DepthPipeline(model, "incremental", hint_min_confidence=1.5)
+    r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "model", "--dataset", str(room.path),
+                        "--hint-min-confidence", "-0.1", "-q"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "a map weight in [0, 1]" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "edge_app.cli", "eval", "model", "--dataset", str(room.path),
+                        "--hint-min-confidence", "0.01", "--record", "x", "-q"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode != 0 and "--hint-min-confidence out" in r.stderr
+
+
 def test_bench_pipeline_times_every_stage_of_both_precisions(room, tmp_path):
     """`bench pipeline`: per-stage medians for edge int8 and fp32, for int8 with the landmarks
     in line after the depth (the baseline of making them in the background) and for int8 with

@@ -62,6 +62,7 @@ def test_hint_probe_over_rooms(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "2 unseen rooms" in r.stdout and "rooms that show it" in r.stdout
     assert "off+hint 0.5" in r.stdout and "baselines x and ÷ 1.3" in r.stdout
+    assert "own 0.05" in r.stdout and "says nothing new" in r.stdout
     res = json.loads(out.read_text())
     assert [x["seed"] for x in res["rooms"]] == [27182, 31415]
     # a room's row is `probe_hints` on its folder

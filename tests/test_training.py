@@ -397,6 +397,43 @@ def test_held_no_hint_loss_takes_the_teacher_where_there_is_no_hint_and_the_trut
     assert parts["log_l1"] == pytest.approx(want_parts["log_l1"], rel=1e-4)
 
 
+def test_self_hints_give_no_hint_samples_the_teachers_depth_as_hint_and_keep_their_target(synth_root, tmp_path):
+    """`--self-hints`: the chosen no-hint samples get the teacher's own no-hint depth as their hint
+    (one confidence each, in range) and still learn that depth; hinted samples keep theirs; the
+    keep term then equals the one computed without self-hints for the same outputs."""
+    from models.network import CONFIGS, DoubleTake
+    from models.train import SELF_HINT_CONF, forward, held_no_hint_loss, main, self_hinted
+    seq = load_sequence(synth_root / "scene_01000")
+    ts = TrainSet([seq], 4, augment=False)
+    b = torch.utils.data.default_collate([ts[0], ts[3], ts[5], ts[7]])
+    b["hint_kind"] = torch.tensor([HINT_NONE, HINT_FULL, HINT_NONE, HINT_NONE])
+    b["hint_depth"][1], b["hint_conf"][1] = b["gt"][1], 0.3
+    torch.manual_seed(0)
+    teacher = DoubleTake(CONFIGS["edge"]).eval()
+    b2, target = self_hinted(b, teacher, 1.0, np.random.default_rng(0))
+    with torch.no_grad():
+        want = forward(teacher, {k: (v[[0, 2, 3]] if torch.is_tensor(v) else v) for k, v in b.items()})[-1]
+    assert torch.allclose(target, want, atol=1e-6)               # the no-hint samples' teacher depth
+    for j, i in enumerate([0, 2, 3]):
+        assert torch.allclose(b2["hint_depth"][i], torch.exp(want[j]), rtol=1e-6)
+        c = b2["hint_conf"][i].unique()
+        assert len(c) == 1 and SELF_HINT_CONF[0] <= float(c) <= SELF_HINT_CONF[1]
+    assert b2["hint_depth"][1].equal(b["hint_depth"][1]) and b2["hint_conf"][1].equal(b["hint_conf"][1])
+    assert float(b["hint_conf"][0].abs().sum()) == 0.0            # the caller's batch is not changed
+    outs = forward(teacher, b2)
+    _, with_target = held_no_hint_loss(outs, b2, teacher, 1.0, target)
+    _, recomputed = held_no_hint_loss(outs, b2, teacher, 1.0)      # the teacher without a hint again
+    assert with_target["keep"] == pytest.approx(recomputed["keep"], rel=1e-5)
+    assert with_target["keep"] > 0          # the teacher itself moves when hinted with its own depth
+    b3, _ = self_hinted(b, teacher, 0.0, np.random.default_rng(0))
+    assert b3["hint_conf"][[0, 2, 3]].abs().sum() == 0
+    base = ["--data", str(synth_root), "--out", str(tmp_path / "run"), "--steps", "1"]
+    with pytest.raises(SystemExit, match="--self-hints needs --keep-no-hint"):
+        main(base + ["--self-hints", "0.5"])
+    with pytest.raises(SystemExit, match="--self-hints: a share"):
+        main(base + ["--self-hints", "1.5", "--keep-no-hint", "1"])
+
+
 def test_keep_no_hint_starts_at_its_teacher_and_trains_every_layer_on_hinted_samples(synth_root, tmp_path):
     """`--keep-no-hint` keeps the network it starts from as the no-hint target (a file beside the
     run) with a fresh optimiser. Before the hint stage every sample is without a hint, and with
@@ -423,6 +460,8 @@ def test_keep_no_hint_starts_at_its_teacher_and_trains_every_layer_on_hinted_sam
         teacher["heads.3.bias"])                                   # the target stays the step-2 network
     log = (out / "train.log").read_text()
     assert "no-hint samples learn the step-2 network" in log and " log_l1 " in log.splitlines()[-2]
+    assert main(base + ["--steps", "6", "--keep-no-hint", "10", "--hint-mix", "1,0,0", "--self-hints", "1"]) == 0
+    assert "step 6/6 epoch" in (out / "train.log").read_text()      # self-hinted no-hint samples train
     with pytest.raises(SystemExit, match="--keep-no-hint"):
         main(base + ["--steps", "6", "--keep-no-hint", "-1"])
     with pytest.raises(SystemExit, match="--keep-no-hint is for --train-only all"):
