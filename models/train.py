@@ -23,6 +23,10 @@ samples teach every layer, not only the Hint MLP, to read a hint. Why: a Hint ML
 over frozen features read truth hints with a near bias and a restart of the whole network on the
 rooms drifted its 7-Scenes depth (README "Hint-MLP fine-tunes", "Restarts from the shipped model").
 
+`--self-hints SHARE` (with `--keep-no-hint`) gives that share of the no-hint samples the held
+network's own no-hint depth as their hint, and they still learn that depth: a hint that only
+repeats what the cost volume says must not move the prediction (`self_hinted`).
+
 `--ema DECAY` also keeps an exponential moving average of the weights (and BatchNorm statistics),
 scored at every validation beside the trained weights (`ema_*` records) and packaged with
 `models.package --weights ema`. The training itself is the same with or without it.
