@@ -263,10 +263,11 @@ def cmd_eval_model(args) -> int:
     from .depth_model import DepthModel
     from .model_eval import evaluate_modes, format_modes_table
     model = DepthModel(args.model, args.precision, threads=args.threads)
-    if args.record and (args.hint_band or args.refine_poses or args.map_scale
-                        or args.hint_min_confidence is not None):
-        raise ValueError("--record stores the default pipeline's figures: leave --hint-band, --refine-poses, "
-                         "--map-scale and --hint-min-confidence out")
+    not_default = [name for name, given in (("--hint-band", args.hint_band), ("--refine-poses", args.refine_poses),
+                                            ("--map-scale", args.map_scale),
+                                            ("--hint-min-confidence", args.hint_min_confidence is not None)) if given]
+    if args.record and not_default:
+        raise ValueError(f"--record stores the default pipeline's figures: leave {' and '.join(not_default)} out")
     if args.rooms is not None:
         if args.record or args.consistency or args.keep or args.frames:
             raise ValueError("--record, --consistency, --keep and --frames take one --dataset, not --rooms "

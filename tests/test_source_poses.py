@@ -182,7 +182,7 @@ def test_eval_model_refine_poses_reports_what_it_did(room, tmp_path, capsys):
     assert counts["agrees"] >= 10 and sum(counts.values()) == 4 * got["results"][0]["keyframes"]
     assert main(["eval", "model", "-q", "--dataset", str(room.path), "--modes", "no-hint", "--refine-poses",
                  "--record", "x"]) != 0
-    assert "leave --hint-band, --refine-poses and --map-scale out" in capsys.readouterr().err
+    assert "default pipeline's figures: leave --refine-poses out" in capsys.readouterr().err
 
 
 def test_bench_pipeline_times_the_optional_stages_against_edge_int8(room, tmp_path):
