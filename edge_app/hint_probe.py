@@ -131,7 +131,9 @@ def probe_hints(seq, model: DepthModel, wrong_scale: float = 1.25,
             m = depth_metrics(f.depth_hw, pred)
             if m is not None:
                 per[name].append(m)
-        if depth_metrics(f.depth_hw, own) is not None:      # the keyframes the cases are scored on
+            if name == "no hint":
+                scored = m is not None          # the keyframes the cases are scored on
+        if scored:
             ok = own > 0
             for c in confidences:
                 shift[c].append(float(np.median(preds[f"own @ {c:g}"][ok] / own[ok])))

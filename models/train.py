@@ -643,6 +643,9 @@ def main(argv=None) -> int:
                                          b["world_T_src"])
             else:
                 loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint, target)
+                if a.self_hints:        # logged, so that a run shows its self-hinted share
+                    none = torch.as_tensor(b["hint_kind"]) == HINT_NONE
+                    parts["self_hinted"] = float((b["hint_conf"].flatten(1).amax(1).cpu() > 0)[none].float().sum()) / a.batch
             if hint_only:
                 x = hint_io["x"]
                 none = (x[:, 1:2] < 0).to(x.dtype)               # |hint - plane| is -1 where there is no hint

@@ -461,7 +461,8 @@ def test_keep_no_hint_starts_at_its_teacher_and_trains_every_layer_on_hinted_sam
     log = (out / "train.log").read_text()
     assert "no-hint samples learn the step-2 network" in log and " log_l1 " in log.splitlines()[-2]
     assert main(base + ["--steps", "6", "--keep-no-hint", "10", "--hint-mix", "1,0,0", "--self-hints", "1"]) == 0
-    assert "step 6/6 epoch" in (out / "train.log").read_text()      # self-hinted no-hint samples train
+    assert "step 6/6 epoch 0 | keep" in (out / "train.log").read_text() and " self_hinted 1.0000 " in \
+        (out / "train.log").read_text().splitlines()[-2]         # every (no-hint) sample was self-hinted
     with pytest.raises(SystemExit, match="--keep-no-hint"):
         main(base + ["--steps", "6", "--keep-no-hint", "-1"])
     with pytest.raises(SystemExit, match="--keep-no-hint is for --train-only all"):
