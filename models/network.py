@@ -12,6 +12,7 @@ Encoders are plain conv stacks trained from scratch (no pretrained weights exist
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -51,6 +52,55 @@ CONFIGS = {
                       dec_channels=(96, 64, 48, 32)),
 }
 assert CONFIGS["paper"].metadata_dim == 202
+
+
+_EXPORT_LAYOUT = False
+
+
+@contextlib.contextmanager
+def export_layout():
+    """Run the per-(plane, pixel) MLPs as ONNX export does (Conv3d, `W @ x`) in torch too: the
+    baseline of `models.bench_train` and of the parity test."""
+    global _EXPORT_LAYOUT
+    before, _EXPORT_LAYOUT = _EXPORT_LAYOUT, True
+    try:
+        yield
+    finally:
+        _EXPORT_LAYOUT = before
+
+
+def _gemm_layout() -> bool:
+    return not (_EXPORT_LAYOUT or torch.onnx.is_in_onnx_export())
+
+
+def _gemm(W, x):
+    """W (k, m) applied to x (B, m, n): one batched GEMM per sample. `W @ x` folds the batch into
+    one matrix product by transposing x, a copy of the whole cost volume each way (the copies
+    were 15 % of a CPU training step). ONNX export keeps `W @ x`: a MatMul, as shipped."""
+    if not _gemm_layout():
+        return W @ x
+    return torch.bmm(W.expand(x.shape[0], *W.shape), x)
+
+
+class PointwiseMLP(nn.Sequential):
+    """1x1x1 Conv3d layers and activations applied at every (plane, pixel) of a (B, c, D, h, w)
+    volume. Trained as batched GEMMs over (B, c, D·h·w), the same numbers: torch's CPU Conv3d
+    with a 1x1x1 kernel and 12-32 channels, with its backward, was a fifth of a training step.
+    ONNX export keeps the Conv3d nodes (the shipped graphs' structure, which `models.recover` and
+    `models.hint_response` read; onnxruntime runs them as fast as MatMuls)."""
+
+    def forward(self, x):
+        if not _gemm_layout():
+            return super().forward(x)
+        B, sp = x.shape[0], x.shape[2:]
+        y = x.reshape(B, x.shape[1], -1)
+        for m in self:
+            if isinstance(m, nn.Conv3d):
+                W = m.weight.reshape(m.out_channels, -1)
+                y = torch.baddbmm(m.bias[None, :, None], W.expand(B, *W.shape), y)
+            else:
+                y = m(y)
+        return y.reshape(B, y.shape[1], *sp)
 
 
 def conv(cin, cout, k=3, s=1):
@@ -201,14 +251,14 @@ def match_scores(cfg: NetConfig, mlp: nn.Sequential, cur_f, src_f, geom: dict):
     W = mlp[0].weight.reshape(mlp[0].out_channels, -1)                        # k, M
     k = W.shape[0]
     Wc, Ws = W[:, :C + 4], W[:, C + 4:].reshape(k, S, C + 10)
-    common = (Wc[:, :C] @ cur_f.reshape(B, C, n) + Wc[:, C + 1:] @ q["ray_cur"]
+    common = (_gemm(Wc[:, :C], cur_f.reshape(B, C, n)) + _gemm(Wc[:, C + 1:], q["ray_cur"])
               + mlp[0].bias[None, :, None])                                   # B,k,n
     Wf = Ws[:, :, :C].reshape(k, S * C)
     Wsc = Ws[:, :, C:C + 4].reshape(k, S * 4)
     Wr = Ws[:, :, C + 4:C + 7].reshape(k, S * 3)
     Wp = Ws[:, :, C + 7:].reshape(k, S * 3)
-    hid = (Wf @ q["warped"].reshape(B, S * C, D * n) + Wsc @ q["scalars"].reshape(B, S * 4, D * n)
-           + Wr @ q["ray_src"].reshape(B, S * 3, D * n)).reshape(B, k, D, n)
+    hid = (_gemm(Wf, q["warped"].reshape(B, S * C, D * n)) + _gemm(Wsc, q["scalars"].reshape(B, S * 4, D * n))
+           + _gemm(Wr, q["ray_src"].reshape(B, S * 3, D * n))).reshape(B, k, D, n)
     hid = (hid + common[:, :, None] + (Wc[:, C:C + 1] * q["depths"][None])[None, :, :, None]
            + (Wp @ q["pose"].reshape(B, S * 3, 1))[:, :, :, None])
     return mlp[1:](hid.reshape(B, k, D, h, w))
@@ -229,11 +279,11 @@ class DoubleTake(nn.Module):
         self.matching = MatchingEncoder(cfg)
         self.image = ImageEncoder(cfg)
         m = cfg.metadata_dim
-        self.match_mlp = nn.Sequential(nn.Conv3d(m, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
+        self.match_mlp = PointwiseMLP(nn.Conv3d(m, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
                                        nn.Conv3d(cfg.match_hidden, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
                                        nn.Conv3d(cfg.match_hidden, 1, 1))
         hh = cfg.hint_hidden
-        self.hint_mlp = nn.Sequential(nn.Conv3d(3, hh, 1), nn.LeakyReLU(0.2), nn.Conv3d(hh, hh, 1),
+        self.hint_mlp = PointwiseMLP(nn.Conv3d(3, hh, 1), nn.LeakyReLU(0.2), nn.Conv3d(hh, hh, 1),
                                       nn.LeakyReLU(0.2), nn.Conv3d(hh, 1, 1))
         cv, py, dec = cfg.cv_channels, cfg.pyramid, cfg.dec_channels
         # cost-volume encoder: stride 4 (planes as channels + image features), then three

@@ -1,10 +1,12 @@
 """The torch DoubleTake network (training side): shapes, the plane-sweep geometry, hint coding."""
+import contextlib
+
 import pytest
 
 torch = pytest.importorskip("torch", reason="torch is the `train` extra; `make test` installs it")
 
-from models.network import (CONFIGS, DoubleTake, cost_volume_K, feature_volume, match_scores,  # noqa: E402
-                            plane_depths, sweep_geometry)
+from models.network import (CONFIGS, DoubleTake, cost_volume_K, export_layout, feature_volume,  # noqa: E402
+                            match_scores, plane_depths, sweep_geometry)
 
 
 def test_paper_metadata_is_202_values_and_edge_is_smaller():
@@ -129,3 +131,41 @@ def test_onnx_export_matches_torch(tmp_path):
     got = pred.run(None, {k: ex[k].numpy() for k in PREDICT_INPUTS})[0]
     assert got.shape == (1, 1, 96, 128)
     assert np.abs(got - ref).max() < 1e-3
+
+
+def test_training_gemm_path_equals_the_exported_conv3d_path():
+    """The matching and Hint MLPs run as batched GEMMs in training and as Conv3d / MatMul in
+    ONNX export (`PointwiseMLP`, `_gemm`): same outputs and gradients, hinted and not."""
+    cfg = CONFIGS["edge"]
+    torch.manual_seed(3)
+    net = DoubleTake(cfg)
+    W, H = cfg.image_wh
+    K, cur, src = _identity_batch(cfg, cfg.sources, torch.linspace(-0.2, 0.2, cfg.sources))
+    B = 2
+    args = (torch.randn(B, 3, H, W), torch.randn(B, cfg.sources, 3, H, W), K.repeat(B, 1, 1),
+            cur.repeat(B, 1, 1), src.repeat(B, 1, 1, 1))
+    hint = torch.rand(B, 1, H // 2, W // 2) * 3
+    hint[0, :, :20] = 0                                         # some pixels without a hint
+    conf = torch.rand(B, 1, H // 2, W // 2)
+
+    def run(export_path: bool):
+        net.zero_grad()
+        with export_layout() if export_path else contextlib.nullcontext():
+            outs = net(*args, hint, conf)
+        sum((o * torch.linspace(0.5, 1.5, o.numel()).reshape(o.shape)).mean() for o in outs).backward()
+        return ([o.detach() for o in outs],
+                {k: p.grad.clone() for k, p in net.named_parameters() if p.grad is not None})
+
+    outs_conv, grads_conv = run(True)
+    outs_gemm, grads_gemm = run(False)
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(outs_conv, outs_gemm))
+    assert grads_conv.keys() == grads_gemm.keys()
+    compared = 0
+    for k, g in grads_conv.items():
+        scale = g.abs().max()
+        if scale < 1e-6:            # biases before a batch norm: zero up to rounding either way
+            continue
+        assert (g - grads_gemm[k]).abs().max() <= 1e-3 * scale, k
+        compared += 1
+    assert compared > 50 and any(k.startswith("match_mlp.") for k in grads_conv) \
+        and grads_conv["hint_mlp.0.weight"].abs().max() > 1e-6

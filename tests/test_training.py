@@ -731,3 +731,16 @@ def test_hints_from_another_run_made_by_the_same_weights_are_reused_and_others_r
     np.savez(short / "scene_01000.npz", **{k: v[:-1] for k, v in z.items()})
     with pytest.raises(ValueError, match=r"scene_01000.npz: hints for 13 frames, but scene_01000 has 14"):
         hints_for_sequences(DoubleTake(CONFIGS["edge"]), [seq], short, "cpu", log=lambda *a: None)
+
+
+def test_training_step_benchmark_times_both_layouts_and_writes_json(synth_root, tmp_path, capsys):
+    from models.bench_train import main
+    out = tmp_path / "bench.json"
+    assert main(["--data", str(synth_root), "--batch", "2", "--steps", "1", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["median_s_per_step"]) == {"gemm", "export"} and all(v > 0 for v in r["median_s_per_step"].values())
+    assert r["gemm_over_export"] == pytest.approx(r["median_s_per_step"]["gemm"] / r["median_s_per_step"]["export"])
+    assert r["scene"] == "scene_01000" and r["batch"] == 2 and "machine" in r
+    assert "gemm / export" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no splits.json"):
+        main(["--data", str(tmp_path)])
