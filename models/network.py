@@ -280,11 +280,11 @@ class DoubleTake(nn.Module):
         self.image = ImageEncoder(cfg)
         m = cfg.metadata_dim
         self.match_mlp = PointwiseMLP(nn.Conv3d(m, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
-                                       nn.Conv3d(cfg.match_hidden, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
-                                       nn.Conv3d(cfg.match_hidden, 1, 1))
+                                      nn.Conv3d(cfg.match_hidden, cfg.match_hidden, 1), nn.LeakyReLU(0.2),
+                                      nn.Conv3d(cfg.match_hidden, 1, 1))
         hh = cfg.hint_hidden
         self.hint_mlp = PointwiseMLP(nn.Conv3d(3, hh, 1), nn.LeakyReLU(0.2), nn.Conv3d(hh, hh, 1),
-                                      nn.LeakyReLU(0.2), nn.Conv3d(hh, 1, 1))
+                                     nn.LeakyReLU(0.2), nn.Conv3d(hh, 1, 1))
         cv, py, dec = cfg.cv_channels, cfg.pyramid, cfg.dec_channels
         # cost-volume encoder: stride 4 (planes as channels + image features), then three
         # stride-2 stages, each fused with the image features of its stride

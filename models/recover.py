@@ -46,19 +46,20 @@ from onnx import numpy_helper
 
 from .export import PREDICT_INPUTS, _Predict, example_inputs, export
 from .losses import log_l1
-from .network import CONFIGS, DoubleTake, plane_depths
+from .network import CONFIGS, DoubleTake, export_layout, plane_depths
 
 UNEXPORTED = ("heads.0.", "heads.1.", "heads.2.")
 
 
 def _conv_call_order(module: nn.Module, run) -> list[nn.Module]:
-    """Convolutions in the order a forward pass calls them (the order of the traced graph)."""
+    """Convolutions in the order a forward pass calls them (the order of the traced graph, so
+    in the export layout, where the per-(plane, pixel) MLPs are Conv3d calls)."""
     order, hooks = [], []
     for m in module.modules():
         if isinstance(m, (nn.Conv2d, nn.Conv3d)):
             hooks.append(m.register_forward_hook(lambda mod, i, o: order.append(mod)))
     try:
-        with torch.no_grad():
+        with torch.no_grad(), export_layout():
             run()
     finally:
         for h in hooks:
