@@ -69,7 +69,7 @@ def bench(data: Path, config: str = "edge", batch: int = 4, steps: int = 6, thre
             + f" [ETA {(steps - i - 1) / rate:.0f} s]")
     med = {k: float(np.median(v)) for k, v in times.items()}
     return {"config": config, "batch": batch, "steps": steps, "threads": torch.get_num_threads(),
-            "scene": seq.name, "seconds_per_step": {k: times[k] for k in LAYOUTS},
+            "scene": seq.name, "seconds_per_step": times,
             "median_s_per_step": med, "steps_per_s": {k: 1 / v for k, v in med.items()},
             "gemm_over_export": med["gemm"] / med["export"]}
 

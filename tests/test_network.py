@@ -148,16 +148,25 @@ def test_training_gemm_path_equals_the_exported_conv3d_path():
     hint[0, :, :20] = 0                                         # some pixels without a hint
     conf = torch.rand(B, 1, H // 2, W // 2)
 
+    conv3d_calls = []
+    for m in net.modules():
+        if isinstance(m, torch.nn.Conv3d):
+            m.register_forward_hook(lambda mod, i, o: conv3d_calls.append(mod))
+
     def run(export_path: bool):
         net.zero_grad()
+        conv3d_calls.clear()
         with export_layout() if export_path else contextlib.nullcontext():
             outs = net(*args, hint, conf)
         sum((o * torch.linspace(0.5, 1.5, o.numel()).reshape(o.shape)).mean() for o in outs).backward()
         return ([o.detach() for o in outs],
-                {k: p.grad.clone() for k, p in net.named_parameters() if p.grad is not None})
+                {k: p.grad.clone() for k, p in net.named_parameters() if p.grad is not None}, len(conv3d_calls))
 
-    outs_conv, grads_conv = run(True)
-    outs_gemm, grads_gemm = run(False)
+    outs_conv, grads_conv, calls_conv = run(True)
+    outs_gemm, grads_gemm, calls_gemm = run(False)
+    # the two runs took different paths: the first layer of the matching MLP is split into
+    # products in both, its other two layers and the Hint MLP's three are Conv3d calls in one
+    assert (calls_conv, calls_gemm) == (5, 0)
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(outs_conv, outs_gemm))
     assert grads_conv.keys() == grads_gemm.keys()
     compared = 0
