@@ -120,10 +120,47 @@ def cmd_sim_replay(args) -> int:
 def cmd_eval_depth(args) -> int:
     from .datasets import open_sequence
     from .evaluate import depth_result_to_json, evaluate_depth, format_depth_table
-    result = evaluate_depth(open_sequence(args.dataset), args.pred, progress=not args.quiet)
+    seq = open_sequence(args.dataset)
+    result = evaluate_depth(seq, args.pred, progress=not args.quiet, parts=args.parts)
     print(format_depth_table(result["mean"], title=f"depth: {args.pred} vs {args.dataset}"))
+    if args.parts:
+        from .error_parts import format_parts
+        print()
+        print(format_parts(result["parts"], "where the error lies:"))
+    if args.picture:
+        _depth_picture(seq, args.pred, result["per_frame"], args.picture, args.picture_frames)
     _write_json(args.json, depth_result_to_json(result))
     return 0
+
+
+def _depth_picture(seq, pred_dir, per_frame: list, out, ids_text) -> None:
+    """`eval depth --picture`: the frames named (default: the 4 with the largest Abs Rel)."""
+    from .error_parts import error_picture
+    from .evaluate import find_predictions, load_prediction
+    scored = {f["frame_id"]: f["abs_rel"] for f in per_frame}
+    if ids_text:
+        try:
+            ids = [int(x) for x in ids_text.split(",") if x.strip()]
+        except ValueError:
+            raise ValueError(f"--picture-frames: comma-separated frame ids, got {ids_text!r}") from None
+        missing = [i for i in ids if i not in scored]
+        if missing or not ids:
+            raise ValueError(f"--picture-frames: {missing or ids_text!r} not among the scored frames "
+                             f"({', '.join(map(str, sorted(scored)[:12]))}{' ...' if len(scored) > 12 else ''})")
+    else:
+        ids = sorted(sorted(scored, key=lambda i: -scored[i])[:4])
+    preds = find_predictions(pred_dir)
+    index = {fid: i for i, fid in enumerate(seq.frame_ids())}
+    rows = []
+    for fid in ids:
+        f = seq.read(index[fid])
+        rows.append((fid, f.rgb_hw3, f.depth_hw, load_prediction(preds[fid])))
+    import cv2
+    out = Path(out)
+    if not cv2.imwrite(str(out), error_picture(rows)):
+        raise OSError(f"{out}: could not write the picture (folder missing or not writable, or not a .png/.jpg name)")
+    print(f"wrote {out} (frames {', '.join(map(str, ids))}: image | ground truth | prediction | log(pred/gt), "
+          "red too far, blue too near)")
 
 
 def cmd_eval_mesh(args) -> int:
@@ -571,6 +608,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = add(ev, "depth", cmd_eval_depth, "depth metrics of predictions against a dataset's ground truth")
     p.add_argument("--dataset", required=True)
     p.add_argument("--pred", required=True, help="folder of <frame_id>.npy (m) or .png (mm)")
+    p.add_argument("--parts", action="store_true",
+                   help="also split the error: near depth edges or not, flat or textured image, depth bands, "
+                        "without each frame's scale, low-frequency share (edge_app.error_parts)")
+    p.add_argument("--picture", default=None, metavar="PNG",
+                   help="draw image | ground truth | prediction | log(pred/gt) for some frames")
+    p.add_argument("--picture-frames", default=None, metavar="IDS",
+                   help="comma-separated frame ids for --picture (default: the 4 with the largest Abs Rel)")
     p.add_argument("--json", default=None)
     p = add(ev, "mesh", cmd_eval_mesh, "accuracy / completion / F-score of a mesh against a reference")
     p.add_argument("--pred", required=True)

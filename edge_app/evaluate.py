@@ -83,12 +83,14 @@ def _list_ids(ids, n: int = 8) -> str:
     return s + (f", ... ({len(ids)} in all)" if len(ids) > n else "")
 
 
-def evaluate_depth(sequence, pred_dir: Union[str, os.PathLike], progress: bool = True) -> dict:
+def evaluate_depth(sequence, pred_dir: Union[str, os.PathLike], progress: bool = True,
+                   parts: bool = False) -> dict:
     """Score every prediction in `pred_dir` against `sequence`'s ground-truth depth.
 
     `sequence`: a SequenceReader (or a dataset folder, opened with open_sequence).
     Returns {"mean": mean_metrics(per_frame) (with "frames"), "per_frame": [{"frame_id", ...}],
-    "skipped": [{"frame_id", "reason"}]}. Frames whose ground truth is missing or has no valid
+    "skipped": [{"frame_id", "reason"}]}, with `parts` also "parts": where the error lies
+    (`edge_app.error_parts.pool_parts`). Frames whose ground truth is missing or has no valid
     pixel are skipped and listed. Raises ValueError when the folder holds no prediction, when a
     prediction's id is not a frame of the sequence, or when no frame could be scored.
     """
@@ -107,7 +109,9 @@ def evaluate_depth(sequence, pred_dir: Union[str, os.PathLike], progress: bool =
 
     from tqdm import tqdm
 
-    per_frame, skipped = [], []
+    from .error_parts import frame_error_parts, pool_parts
+
+    per_frame, skipped, split = [], [], []
     for fid, path in tqdm(preds.items(), total=len(preds), disable=not progress,
                           desc="depth eval", unit="frame"):
         frame = sequence.read(index[fid])
@@ -123,10 +127,13 @@ def evaluate_depth(sequence, pred_dir: Union[str, os.PathLike], progress: bool =
             skipped.append({"frame_id": fid, "reason": "no valid ground-truth pixel in (0.5, 10) m"})
             continue
         per_frame.append({"frame_id": fid, **m})
+        if parts:
+            split.append(frame_error_parts(frame.depth_hw, pred, frame.rgb_hw3))
     if not per_frame:
         raise ValueError(f"{pred_dir}: none of the {len(preds)} predicted frames has valid "
                          f"ground-truth depth in {sequence.path} (skipped: {_list_ids(s['frame_id'] for s in skipped)})")
-    return {"mean": mean_metrics(per_frame), "per_frame": per_frame, "skipped": skipped}
+    return {"mean": mean_metrics(per_frame), "per_frame": per_frame, "skipped": skipped,
+            **({"parts": pool_parts(split)} if parts else {})}
 
 
 def depth_result_to_json(result: dict) -> dict:
@@ -137,6 +144,8 @@ def depth_result_to_json(result: dict) -> dict:
     out["frames"] = int(mean.get("frames", len(result.get("per_frame", []))))
     out["per_frame"] = [dict(f) for f in result.get("per_frame", [])]
     out["skipped_frames"] = [dict(s) for s in result.get("skipped", [])]
+    if "parts" in result:
+        out["parts"] = result["parts"]
     return out
 
 

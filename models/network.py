@@ -73,6 +73,18 @@ def _gemm_layout() -> bool:
     return not (_EXPORT_LAYOUT or torch.onnx.is_in_onnx_export())
 
 
+def _full_precision(device_type: str):
+    """Autocast off (`models.train --autocast bf16`): the sweep geometry (pixel coordinates up to
+    64, pose products) and the log-depth heads stay fp32, where bf16's 8-bit mantissa would
+    sample a third of a pixel off and step the depth by 0.6 %. A no-op without autocast."""
+    return torch.autocast(device_type, enabled=False)
+
+
+def _f32(x):
+    """x as fp32; no Cast node in an exported graph, where x is fp32 already."""
+    return x if x.dtype == torch.float32 else x.float()
+
+
 def _gemm(W, x):
     """W (k, m) applied to x (B, m, n): one batched GEMM per sample. `W @ x` folds the batch into
     one matrix product by transposing x, a copy of the whole cost volume each way (the copies
@@ -246,8 +258,9 @@ def match_scores(cfg: NetConfig, mlp: nn.Sequential, cur_f, src_f, geom: dict):
     202-channel volume is never concatenated (that concat was most of the edge model's time)."""
     B, C, h, w = cur_f.shape
     S, D, n = src_f.shape[1], cfg.planes, h * w
-    q = _sweep_parts(cfg, cur_f, src_f, geom["K_cv"], geom["invK_cv"], geom["src_T_cur"],
-                     geom["world_R_cur"], geom["world_R_src"])
+    with _full_precision(cur_f.device.type):
+        q = _sweep_parts(cfg, _f32(cur_f), _f32(src_f), geom["K_cv"], geom["invK_cv"], geom["src_T_cur"],
+                         geom["world_R_cur"], geom["world_R_src"])
     W = mlp[0].weight.reshape(mlp[0].out_channels, -1)                        # k, M
     k = W.shape[0]
     Wc, Ws = W[:, :C + 4], W[:, C + 4:].reshape(k, S, C + 10)
@@ -307,7 +320,8 @@ class DoubleTake(nn.Module):
         B, S = src_rgb.shape[:2]
         cur_f = self.encode(cur_rgb)
         src_f = self.encode(src_rgb.flatten(0, 1)).reshape(B, S, *cur_f.shape[1:])
-        geom = sweep_geometry(cost_volume_K(K), world_T_cur, world_T_src)
+        with _full_precision(K.device.type):
+            geom = sweep_geometry(cost_volume_K(_f32(K)), _f32(world_T_cur), _f32(world_T_src))
         return self.predict(cur_rgb, cur_f, src_f, geom, hint_depth, hint_conf)
 
     def predict(self, cur_rgb, cur_f, src_f, geom: dict, hint_depth=None, hint_conf=None):
@@ -322,8 +336,8 @@ class DoubleTake(nn.Module):
             hint_conf = torch.zeros_like(hint_depth)
         hd = F.interpolate(hint_depth, size=(h, w), mode="nearest")
         hc = F.interpolate(hint_conf, size=(h, w), mode="nearest")
-        has = (hd > 0).to(score.dtype)
-        planes = plane_depths(cfg).to(score)[None, None, :, None, None]
+        has = (hd > 0).to(hd.dtype)         # hint terms in the hint's fp32, also under autocast
+        planes = plane_depths(cfg).to(hd)[None, None, :, None, None]
         diff = has[:, :, None] * (hd[:, :, None] - planes).abs() + (1 - has[:, :, None]) * -1.0
         conf = has[:, :, None] * hc[:, :, None]
         cost = self.hint_mlp(torch.cat([score, diff.expand_as(score), conf.expand_as(score)], 1))[:, 0]
@@ -340,5 +354,6 @@ class DoubleTake(nn.Module):
         for i in range(4):
             x = F.interpolate(x, size=skips[i].shape[-2:], mode="nearest")
             x = self.dec[i](torch.cat([x, skips[i]], 1))
-            outs.append(lo + (hi - lo) * torch.sigmoid(self.heads[i](x)))
+            with _full_precision(x.device.type):
+                outs.append(lo + (hi - lo) * torch.sigmoid(self.heads[i](_f32(x))))
         return outs

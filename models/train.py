@@ -46,6 +46,7 @@ confidence 0.05 and 0.5).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import math
@@ -115,14 +116,25 @@ def _batch_to(b: dict, dev) -> dict:
     return {k: (v.to(dev, non_blocking=True) if torch.is_tensor(v) else v) for k, v in b.items()}
 
 
-def forward(net: DoubleTake, b: dict):
+AUTOCAST = ("none", "bf16")
+
+
+def forward(net: DoubleTake, b: dict, autocast: str = "none"):
     """The network on a batch; the source poses it is given are the perturbed ones where
-    `TrainSet(pose_noise=)` made them (the losses keep the true ones)."""
-    return net(b["cur_rgb"], b["src_rgb"], b["K"], b["world_T_cur"], b.get("world_T_src_in", b["world_T_src"]),
-               b["hint_depth"], b["hint_conf"])
+    `TrainSet(pose_noise=)` made them (the losses keep the true ones). `autocast="bf16"`
+    (`--autocast`): convolutions and matrix products in bfloat16, the sweep geometry and the
+    log-depth heads in fp32 (`network._full_precision`); the outputs are fp32 either way, and
+    the losses run outside autocast (their projections need fp32)."""
+    if autocast not in AUTOCAST:
+        raise ValueError(f"autocast: one of {AUTOCAST}, got {autocast!r}")
+    amp = (torch.autocast(b["cur_rgb"].device.type, dtype=torch.bfloat16) if autocast == "bf16"
+           else contextlib.nullcontext())
+    with amp:
+        return net(b["cur_rgb"], b["src_rgb"], b["K"], b["world_T_cur"], b.get("world_T_src_in", b["world_T_src"]),
+                   b["hint_depth"], b["hint_conf"])
 
 
-def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float, target=None):
+def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float, target=None, autocast: str = "none"):
     """`--keep-no-hint`: the ground-truth losses on the batch's hinted samples, plus `weight` times
     the mean squared difference between the finest log depth and the teacher's on its samples
     without a hint (the teacher sees the same augmented input; `target`: that log depth when
@@ -136,24 +148,25 @@ def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float, target=
     keep = outs[-1].new_zeros(())
     if none.any():
         if target is None:
-            target = teacher_no_hint(teacher, b, none)
+            target = teacher_no_hint(teacher, b, none, autocast)
         keep = ((outs[-1][none] - target) ** 2).mean()
     parts["keep"] = float(keep.detach())
     return loss + weight * keep, parts
 
 
 @torch.no_grad()
-def teacher_no_hint(teacher: DoubleTake, b: dict, none: torch.Tensor) -> torch.Tensor:
-    """The teacher's finest log depth on the batch's samples `none` (a mask), without a hint."""
+def teacher_no_hint(teacher: DoubleTake, b: dict, none: torch.Tensor, autocast: str = "none") -> torch.Tensor:
+    """The teacher's finest log depth on the batch's samples `none` (a mask), without a hint
+    (in the trainee's `autocast`, so that both start equal)."""
     sub = {k: (v[none] if torch.is_tensor(v) and v.shape[:1] == none.shape else v) for k, v in b.items()}
     sub["hint_depth"], sub["hint_conf"] = torch.zeros_like(sub["hint_depth"]), torch.zeros_like(sub["hint_conf"])
-    return forward(teacher, sub)[-1]
+    return forward(teacher, sub, autocast)[-1]
 
 
 SELF_HINT_CONF = (0.02, 0.6)    # confidence range of `--self-hints` (training hints: median 0.04-0.09, p95 0.4-0.5)
 
 
-def self_hinted(b: dict, teacher: DoubleTake, share: float, rng: np.random.Generator):
+def self_hinted(b: dict, teacher: DoubleTake, share: float, rng: np.random.Generator, autocast: str = "none"):
     """`--self-hints`: (the batch with `share` of its no-hint samples given the teacher's own no-hint
     depth as their hint, at one confidence per sample log-uniform in `SELF_HINT_CONF`; the
     teacher's no-hint log depth of all no-hint samples, their target in `held_no_hint_loss`, or
@@ -164,7 +177,7 @@ def self_hinted(b: dict, teacher: DoubleTake, share: float, rng: np.random.Gener
     none = torch.as_tensor(b["hint_kind"], device=b["gt"].device) == HINT_NONE
     if not none.any():
         return b, None
-    target = teacher_no_hint(teacher, b, none)
+    target = teacher_no_hint(teacher, b, none, autocast)
     pick = torch.from_numpy(rng.random(int(none.sum())) < share).to(none.device)
     if pick.any():
         b = dict(b)
@@ -384,6 +397,9 @@ def main(argv=None) -> int:
                     help="processes that assemble the training batches ahead of the optimiser (0: in line; "
                          "a GPU needs several, see models/device_train.sh); the batches are the same")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--autocast", choices=AUTOCAST, default="none",
+                    help="bf16: the training forward passes in bfloat16 autocast (sweep geometry, depth heads and "
+                         "losses fp32; validation, hints and export fp32); README 'Training' has its speed and quality")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     try:
@@ -636,13 +652,14 @@ def main(argv=None) -> int:
             b = _batch_to(b, dev)
             target = None
             if a.self_hints:
-                b, target = self_hinted(b, teacher, a.self_hints, np.random.default_rng([a.seed, state["step"]]))
-            outs = forward(net, b)
+                b, target = self_hinted(b, teacher, a.self_hints, np.random.default_rng([a.seed, state["step"]]),
+                                        a.autocast)
+            outs = forward(net, b, a.autocast)
             if teacher is None:
                 loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"],
                                          b["world_T_src"])
             else:
-                loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint, target)
+                loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint, target, a.autocast)
                 if a.self_hints:        # logged, so that a run shows its self-hinted share
                     none = torch.as_tensor(b["hint_kind"]) == HINT_NONE
                     parts["self_hinted"] = float((b["hint_conf"].flatten(1).amax(1).cpu() > 0)[none].float().sum()) / a.batch

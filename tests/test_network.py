@@ -178,3 +178,39 @@ def test_training_gemm_path_equals_the_exported_conv3d_path():
         compared += 1
     assert compared > 50 and any(k.startswith("match_mlp.") for k in grads_conv) \
         and grads_conv["hint_mlp.0.weight"].abs().max() > 1e-6
+
+
+def test_bf16_autocast_keeps_the_sweep_geometry_and_the_depth_heads_in_fp32(monkeypatch):
+    """`models.train --autocast bf16`: the convolutions run in bfloat16, but the plane sweep's
+    pixel coordinates and pose products and the log-depth heads stay fp32 (`_full_precision`),
+    so the outputs are fp32 and near the fp32 network's."""
+    import models.network as network
+    cfg = CONFIGS["edge"]
+    torch.manual_seed(5)
+    net = DoubleTake(cfg).eval()
+    W, H = cfg.image_wh
+    K, cur, src = _identity_batch(cfg, cfg.sources, torch.linspace(-0.2, 0.2, cfg.sources))
+    args = (torch.randn(1, 3, H, W), torch.randn(1, cfg.sources, 3, H, W), K, cur, src,
+            torch.rand(1, 1, H // 2, W // 2) * 3, torch.rand(1, 1, H // 2, W // 2))
+    seen = {"sweep": [], "heads": [], "convs": []}
+    sweep = network._sweep_parts
+
+    def recording_sweep(*a, **k):
+        seen["sweep"].append((torch.is_autocast_enabled("cpu"),
+                              {x.dtype for x in a if torch.is_tensor(x)}))
+        return sweep(*a, **k)
+
+    monkeypatch.setattr(network, "_sweep_parts", recording_sweep)
+    for m in net.heads:
+        m.register_forward_hook(lambda mod, i, o: seen["heads"].append((i[0].dtype, o.dtype)))
+    net.image.stages[2].c1.register_forward_hook(lambda mod, i, o: seen["convs"].append(o.dtype))
+    with torch.no_grad():
+        ref = net(*args)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = net(*args)
+    assert seen["convs"] == [torch.float32, torch.bfloat16]          # autocast did act
+    assert seen["sweep"] == [(False, {torch.float32})] * 2
+    assert seen["heads"] == [(torch.float32, torch.float32)] * 8
+    assert all(o.dtype == torch.float32 for o in low)
+    d = (ref[-1] - low[-1]).abs()
+    assert d.mean() < 5e-3 and d.max() < 5e-2, (float(d.mean()), float(d.max()))

@@ -736,11 +736,40 @@ def test_hints_from_another_run_made_by_the_same_weights_are_reused_and_others_r
 def test_training_step_benchmark_times_both_layouts_and_writes_json(synth_root, tmp_path, capsys):
     from models.bench_train import main
     out = tmp_path / "bench.json"
-    assert main(["--data", str(synth_root), "--batch", "2", "--steps", "1", "--json", str(out)]) == 0
+    assert main(["--data", str(synth_root), "--batch", "2", "--steps", "1", "--bf16", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert set(r["median_s_per_step"]) == {"gemm", "export"} and all(v > 0 for v in r["median_s_per_step"].values())
-    assert r["gemm_over_export"] == pytest.approx(r["median_s_per_step"]["gemm"] / r["median_s_per_step"]["export"])
+    med = r["median_s_per_step"]
+    assert set(med) == {"gemm", "export", "bf16"} and all(v > 0 for v in med.values())
+    assert r["gemm_over_export"] == pytest.approx(med["gemm"] / med["export"])
+    assert r["bf16_over_gemm"] == pytest.approx(med["bf16"] / med["gemm"])
     assert r["scene"] == "scene_01000" and r["batch"] == 2 and "machine" in r
     assert "gemm / export" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no splits.json"):
         main(["--data", str(tmp_path)])
+
+
+def test_bf16_autocast_training_takes_the_same_steps_as_fp32(synth_root, tmp_path):
+    """`--autocast bf16` trains the same network on the same batches: after two AdamW steps from
+    the same start its weight changes point where the fp32 run's do, and the checkpoint says
+    which arithmetic made it. `forward` refuses an unknown kind."""
+    from models.train import forward, main
+    base = ["--data", str(synth_root), "--batch", "2", "--steps", "2", "--hint-from", "100",
+            "--val-every", "100", "--threads", "2"]
+    runs = {}
+    for kind in ("none", "bf16"):
+        out = tmp_path / kind
+        assert main(base + ["--out", str(out), "--autocast", kind]) == 0
+        ck = torch.load(out / "last.pt", weights_only=False)
+        assert ck["state"]["step"] == 2 and ck["args"]["autocast"] == kind
+        runs[kind] = ck["net"]
+    torch.manual_seed(0)                      # the trainer's seed: the weights both runs started from
+    from models.network import CONFIGS, DoubleTake
+    start = DoubleTake(CONFIGS["edge"]).state_dict()
+    keys = [k for k, v in start.items() if v.is_floating_point() and "running" not in k]
+    moved = {kind: torch.cat([(runs[kind][k] - start[k]).flatten() for k in keys]) for kind in runs}
+    assert moved["none"].abs().max() > 0 and moved["bf16"].abs().max() > 0
+    cos = torch.nn.functional.cosine_similarity(moved["none"], moved["bf16"], 0)
+    assert cos > 0.9, float(cos)
+    assert not all(torch.equal(runs["none"][k], runs["bf16"][k]) for k in keys)   # not the same arithmetic
+    with pytest.raises(ValueError, match="autocast"):
+        forward(None, {"cur_rgb": torch.zeros(1)}, "fp16")
