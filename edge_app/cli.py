@@ -120,6 +120,8 @@ def cmd_sim_replay(args) -> int:
 def cmd_eval_depth(args) -> int:
     from .datasets import open_sequence
     from .evaluate import depth_result_to_json, evaluate_depth, format_depth_table
+    if args.picture_frames and not args.picture:
+        raise ValueError("--picture-frames names the frames of --picture PNG; give --picture too")
     seq = open_sequence(args.dataset)
     result = evaluate_depth(seq, args.pred, progress=not args.quiet, parts=args.parts)
     print(format_depth_table(result["mean"], title=f"depth: {args.pred} vs {args.dataset}"))

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, required=True, help="a models.scenes folder (splits.json)")
     ap.add_argument("--config", default="edge", choices=sorted(CONFIGS))
     ap.add_argument("--batch", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=6, help="timed steps per layout")
+    ap.add_argument("--steps", type=int, default=6, help="timed steps per variant")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--bf16", action="store_true", help="also time the GEMM layout under bf16 autocast")
     ap.add_argument("--json", type=Path, default=None)

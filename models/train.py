@@ -31,6 +31,10 @@ repeats what the cost volume says must not move the prediction (`self_hinted`).
 scored at every validation beside the trained weights (`ema_*` records) and packaged with
 `models.package --weights ema`. The training itself is the same with or without it.
 
+`--autocast bf16` runs the training forward passes in bfloat16 (the sweep geometry, depth heads and
+losses stay fp32): 1.36x the steps per hour on this project's AVX-512 BF16 CPU with the same losses
+(README "Training").
+
 `--hint-refresh-every N` makes the hints again from the current network once the ones in use
 are N steps old (a new `OUT/hints_stepS` folder; the old one can then be deleted).
 

@@ -111,3 +111,6 @@ def test_eval_depth_cli_prints_the_parts_writes_them_and_draws_the_picture(tmp_p
     assert main(["eval", "depth", "-q", "--dataset", str(tmp_path / "seq"), "--pred", str(pred),
                  "--picture", str(png), "--picture-frames", "2,5"]) == 2
     assert "--picture-frames: [5] not among the scored frames (0, 1, 2)" in capsys.readouterr().err
+    assert main(["eval", "depth", "-q", "--dataset", str(tmp_path / "seq"), "--pred", str(pred),
+                 "--picture-frames", "2"]) == 2
+    assert "give --picture too" in capsys.readouterr().err
