@@ -15,7 +15,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .metrics import resize_nearest
+from .metrics import resize_nearest, scored_pixels
 
 EDGE_JUMP_LOG = 0.05      # a log-depth step above this to a 4-neighbour marks a depth edge
 EDGE_BAND_FRAC = 1 / 80   # half-width of the band around edges, as a share of the image width (8 px at 640)
@@ -32,14 +32,10 @@ def _box(x: np.ndarray, k: int) -> np.ndarray:
 
 def frame_error_parts(gt_hw: np.ndarray, pred_hw: np.ndarray, rgb_hw3: Optional[np.ndarray] = None,
                       min_depth: float = 0.5, max_depth: float = 10.0) -> Optional[dict]:
-    """Sums of one frame (metres; pred resized to the ground truth's size by nearest, as
-    `depth_metrics` does): {"pixels", "abs_rel_sum", "scaled_abs_rel_sum", "scale",
-    "log_abs_sum", "log_low_sum", "parts": {name: [pixels, abs_rel_sum]}}; None without a valid
+    """Sums of one frame (metres; its pixels scored as `depth_metrics` scores them,
+    `metrics.scored_pixels`): {"pixels", "abs_rel_sum", "scaled_abs_rel_sum", "scale", "log_abs_sum", "log_low_sum", "parts": {name: [pixels, abs_rel_sum]}}; None without a valid
     ground-truth pixel. Image parts need `rgb_hw3` (the frame's image, any size)."""
-    gt = np.asarray(gt_hw, dtype=np.float64)
-    p = resize_nearest(pred_hw, gt.shape)
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & np.isfinite(p) & (p > 0)
+    gt, p, valid, _ = scored_pixels(gt_hw, pred_hw, min_depth, max_depth)
     n = int(valid.sum())
     if n == 0:
         return None

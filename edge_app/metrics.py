@@ -55,15 +55,12 @@ def sample_at_size(depth_hw: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray
     return np.asarray(depth_hw, np.float32)[ys][:, xs]
 
 
-def depth_metrics(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5,
-                  max_depth: float = 10.0) -> Optional[dict]:
-    """Depth metrics of one frame, or None when the ground truth has no valid pixel.
-
-    `gt_hw`, `pred_hw`: 2-D arrays in metres (any float dtype, any prediction size with the same
-    aspect ratio as the ground truth within 2 %). Returns floats (metres; a5/a10/a25 in percent
-    0-100), the ints "valid_pixels" and "invalid_pred_pixels" (see module docstring) and
-    "scale_pred_over_gt", the median ratio of prediction to ground truth (a diagnostic).
-    """
+def scored_pixels(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5,
+                  max_depth: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """What a frame is scored on: (ground truth float64, prediction resized nearest to its size
+    with non-finite or <= 0 values at valid pixels set to `INVALID_PRED_DEPTH_M`, valid mask,
+    number of such invalid predictions). The one protocol of `depth_metrics` and
+    `edge_app.error_parts`. Raises ValueError on shapes that cannot be compared."""
     gt = np.asarray(gt_hw, dtype=np.float64)
     pred = np.asarray(pred_hw)
     if gt.ndim != 2 or pred.ndim != 2:
@@ -76,18 +73,30 @@ def depth_metrics(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5
         raise ValueError(f"prediction {pw}x{ph} does not share the aspect ratio of the ground truth "
                          f"{gw}x{gh}; cannot resize it to the ground truth's size")
     p_full = resize_nearest(pred, gt.shape)
-
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth)
+        bad = valid & ~(np.isfinite(p_full) & (p_full > 0))
+    n_bad = int(np.count_nonzero(bad))
+    if n_bad:
+        p_full = np.where(bad, INVALID_PRED_DEPTH_M, p_full)
+    return gt, p_full, valid, n_bad
+
+
+def depth_metrics(gt_hw: np.ndarray, pred_hw: np.ndarray, min_depth: float = 0.5,
+                  max_depth: float = 10.0) -> Optional[dict]:
+    """Depth metrics of one frame, or None when the ground truth has no valid pixel.
+
+    `gt_hw`, `pred_hw`: 2-D arrays in metres (any float dtype, any prediction size with the same
+    aspect ratio as the ground truth within 2 %). Returns floats (metres; a5/a10/a25 in percent
+    0-100), the ints "valid_pixels" and "invalid_pred_pixels" (see module docstring) and
+    "scale_pred_over_gt", the median ratio of prediction to ground truth (a diagnostic).
+    """
+    gt, p_full, valid, n_bad = scored_pixels(gt_hw, pred_hw, min_depth, max_depth)
     n = int(np.count_nonzero(valid))
     if n == 0:
         return None
     g = gt[valid]
     p = p_full[valid]
-    bad = ~np.isfinite(p) | (p <= 0)
-    n_bad = int(np.count_nonzero(bad))
-    if n_bad:
-        p = np.where(bad, INVALID_PRED_DEPTH_M, p)
 
     diff = g - p
     ratio = np.maximum(g / p, p / g)

@@ -60,6 +60,18 @@ def test_pixel_noise_is_high_frequency_and_an_error_on_flat_image_regions_is_fou
     assert _part(pooled, "flat image")["error_share"] == pytest.approx(1.0)
 
 
+def test_a_frame_scores_as_depth_metrics_scores_it_holes_in_the_prediction_included():
+    from edge_app.metrics import depth_metrics
+    gt = _step_scene()
+    pred = gt * 1.1
+    pred[:10, :10] = np.nan                      # counted as 1 mm, as the metrics count it
+    pred[50, 50] = 0.0
+    a = frame_error_parts(gt, pred[::2, ::2])    # half size: resized nearest like the metrics
+    assert a["abs_rel_sum"] / a["pixels"] == pytest.approx(depth_metrics(gt, pred[::2, ::2])["abs_rel"])
+    with pytest.raises(ValueError, match="aspect ratio"):
+        frame_error_parts(gt, gt[:, :40])
+
+
 def test_frames_pool_by_pixels_and_a_frame_without_ground_truth_is_left_out():
     gt = _step_scene()
     a, b = frame_error_parts(gt, gt * 1.1), frame_error_parts(gt[:48], gt[:48] * 1.4)
