@@ -75,8 +75,8 @@ def _gemm_layout() -> bool:
 
 def _full_precision(device_type: str):
     """Autocast off (`models.train --autocast bf16`): the sweep geometry (pixel coordinates up to
-    64, pose products) and the log-depth heads stay fp32, where bf16's 8-bit mantissa would
-    sample a third of a pixel off and step the depth by 0.6 %. A no-op without autocast."""
+    64, pose products) and the log-depth heads stay fp32, where bf16's 8-bit mantissa rounds a
+    coordinate by up to 0.125 px and the log depth by up to 0.006 (0.6 %). A no-op without autocast."""
     return torch.autocast(device_type, enabled=False)
 
 
