@@ -279,18 +279,28 @@ def _data_options(p) -> None:
     p.add_argument("--rooms-dir", default=None,
                    help="keep the rendered rooms here and reuse them (default: a temporary folder)")
     p.add_argument("--room-frames", type=int, default=ROOM_FRAMES, help="frames per room")
+    p.add_argument("--room-view-median", default=None, metavar="LO,HI",
+                   help="camera paths whose views have a median depth in LO-HI metres (e.g. 0.8,2.0: close-range "
+                        "rooms, nearer the 7-Scenes kitchen's 1.6-2.2 m); default the generator's 0.6-3.5 m")
 
 
 def _with_rooms(args, run):
     """Call run(seeds, root) with the parsed --rooms seeds and the rooms folder (a temporary one
     unless --rooms-dir)."""
     import tempfile
-    from .rooms_eval import parse_seeds
+    from .rooms_eval import parse_seeds, parse_view_median
     seeds = parse_seeds(args.rooms)
+    args.room_view_median = parse_view_median(args.room_view_median)
     if args.rooms_dir:
         return run(seeds, Path(args.rooms_dir))
     with tempfile.TemporaryDirectory(prefix="rooms-") as tmp:
         return run(seeds, Path(tmp))
+
+
+def _rooms_only(args) -> None:
+    """Refuse the rooms' own options with --dataset (they would be ignored silently)."""
+    if args.rooms is None and args.room_view_median is not None:
+        raise ValueError("--room-view-median sets how --rooms are rendered; it takes --rooms, not --dataset")
 
 
 def _log(args):
@@ -315,10 +325,12 @@ def cmd_eval_model(args) -> int:
         res = _with_rooms(args, lambda seeds, root: evaluate_rooms(
             model, seeds, root, args.modes.split(","), args.room_frames,
             progress=None if args.quiet else frame_bar, log=_log(args), hint_band_px=args.hint_band,
-            refine_poses=args.refine_poses, map_scale=args.map_scale, hint_min_confidence=args.hint_min_confidence))
+            refine_poses=args.refine_poses, map_scale=args.map_scale, hint_min_confidence=args.hint_min_confidence,
+            view_median_m=args.room_view_median))
         print(format_rooms_modes_table(res))
         _write_json(args.json, res)
         return 0
+    _rooms_only(args)
     seq = open_sequence(args.dataset)
     results = evaluate_modes(seq, model, args.modes.split(","), progress=None if args.quiet else frame_bar,
                              frames=args.frames, out_dir=args.keep, hint_band_px=args.hint_band,
@@ -376,10 +388,12 @@ def cmd_eval_hints(args) -> int:
         from .rooms_eval import format_rooms_probe_table, probe_rooms
         res = _with_rooms(args, lambda seeds, root: probe_rooms(
             model, seeds, root, args.wrong_scale, confs, args.room_frames,
-            progress=None if args.quiet else frame_bar, log=_log(args), pose_scale=args.pose_scale))
+            progress=None if args.quiet else frame_bar, log=_log(args), pose_scale=args.pose_scale,
+            view_median_m=args.room_view_median))
         print(format_rooms_probe_table(res))
         _write_json(args.json, res)
         return 0
+    _rooms_only(args)
     res = probe_hints(open_sequence(args.dataset), model, args.wrong_scale, confs, frames=args.frames,
                       progress=None if args.quiet else frame_bar, flat=args.flat, pose_scale=args.pose_scale)
     print(format_probe_table(res))

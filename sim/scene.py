@@ -66,8 +66,9 @@ from edge_app.frame import Frame
 from . import textures as tex
 
 GENERATOR = "edge-app-procedural-room"
-GENERATOR_VERSION = "1.2"  # 1.1: look-around legs (look_around = 0 gives the 1.0 paths);
-#                            1.2: inset light baking (inset_bake = False gives the 1.0/1.1 images)
+GENERATOR_VERSION = "1.3"  # 1.1: look-around legs (look_around = 0 gives the 1.0 paths);
+#                            1.2: inset light baking (inset_bake = False gives the 1.0/1.1 images);
+#                            1.3: view_median_m (None gives the 1.0-1.2 paths)
 
 BAKE_LIFT_M = 4e-3             # light-baking rays start this far off the surface (and, inset, inward)
 TILE = 512                     # texture tile size (level 0 of the mip pyramid)
@@ -79,6 +80,7 @@ CAM_CLEARANCE_PLAN_M = 0.45    # plan-view clearance the path planner keeps
 CAM_CLEARANCE_MIN_M = 0.30     # 3D clearance every camera position is checked against
 CAM_Z_RANGE_M = (0.8, 2.0)
 VIEW_DEPTH_RANGE_M = (0.5, 4.0)
+VIEW_MEDIAN_M = (VIEW_DEPTH_RANGE_M[0] + 0.1, VIEW_DEPTH_RANGE_M[1] - 0.5)  # a view's median depth
 
 
 def default_textures_dir() -> Optional[Path]:
@@ -1273,8 +1275,9 @@ def _smooth_noise(rng, n: int, sigma_frames: float, std: float, dims: int = 1) -
 class _PathPlanner:
     def __init__(self, layout: _Layout, renderer: _Renderer, rng: np.random.Generator,
                  fps: float, speed: float, look_around: float = 0.0,
-                 look_rng: Optional[np.random.Generator] = None):
+                 look_rng: Optional[np.random.Generator] = None, view_median_m=VIEW_MEDIAN_M):
         self.L, self.r, self.rng, self.fps, self.speed = layout, renderer, rng, fps, speed
+        self.view_median_m = (float(view_median_m[0]), float(view_median_m[1]))
         # look-around legs draw from their own stream: with look_around = 0 the path is the
         # generator 1.0 path of the seed, draw for draw
         self.look_around, self.look_rng = look_around, look_rng
@@ -1383,10 +1386,10 @@ class _PathPlanner:
         return np.array([(ix + 0.5) * PLAN_CELL_M, (iy + 0.5) * PLAN_CELL_M])
 
     def _view_ok(self, depths: np.ndarray) -> np.ndarray:
-        lo, hi = VIEW_DEPTH_RANGE_M
+        lo, hi = self.view_median_m
         med = np.median(depths.reshape(len(depths), -1), axis=1)
         near = (depths.reshape(len(depths), -1) < 0.35).mean(1)
-        return (med >= lo + 0.1) & (med <= hi - 0.5) & (near < 0.08)
+        return (med >= lo) & (med <= hi) & (near < 0.08)
 
     def _pick_view(self, p: np.ndarray, prev_yaw: Optional[float]) -> Optional[tuple[float, float]]:
         """A (yaw, pitch) from `p` whose view passes `_view_ok`, preferring views with many
@@ -1583,7 +1586,7 @@ def _pose(p: np.ndarray, forward: np.ndarray) -> np.ndarray:
 def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), textures_dir=None,
                    speed: float = 1.0, fps: float = 30.0, noise: bool = True, progress: bool = True,
                    overwrite: bool = False, path_variant: int = 0, look_around: float = 0.0,
-                   raycaster: str = "open3d", inset_bake: bool = False) -> dict:
+                   raycaster: str = "open3d", inset_bake: bool = False, view_median_m=None) -> dict:
     """Render one procedural room along a handheld-like camera path into `out_dir` (own
     sequence format: rgb/*.jpg quality 95, depth/*.png uint16 mm, frames.jsonl with K and
     world_T_cam), plus `mesh.ply` (the reference mesh, world frame, metres) and `scene.json`
@@ -1603,6 +1606,10 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     Open3D: the same images up to float rounding, `tests/test_torch_raycast.py`). inset_bake
     (generator 1.2): light baking starts its rays off the edges where two surfaces meet, so
     those edges are no longer dark creases (`bake_points`); False = the 1.0/1.1 images.
+    view_median_m (generator 1.3): (lo, hi) metres a view's median depth must lie in for the path
+    planner to pick it; None = VIEW_MEDIAN_M (0.6-3.5 m, the 1.0-1.2 paths). E.g. (0.8, 2.0) gives
+    close-range paths like a handheld capture along kitchen counters (7-Scenes redkitchen: median
+    depth 1.6-2.2 m), which the default paths see less of (median 1.9-3.3 m).
 
     Returns stats: frames, seconds (wall time, all included), fps_rendered (frames / seconds,
     end to end), render_fps (the frame loop only: render + write), setup_seconds, room_size_m
@@ -1632,6 +1639,14 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         raise ValueError(f"look_around must be a probability in [0, 1], got {look_around!r}")
     if raycaster not in RAYCASTERS:
         raise ValueError(f"raycaster must be one of {RAYCASTERS}, got {raycaster!r}")
+    if view_median_m is not None:
+        try:
+            vlo, vhi = (float(v) for v in view_median_m)
+        except (TypeError, ValueError):
+            raise ValueError(f"view_median_m must be (lo, hi) in metres, got {view_median_m!r}") from None
+        if not (math.isfinite(vlo) and math.isfinite(vhi) and 0 < vlo < vhi):
+            raise ValueError(f"view_median_m must be (lo, hi) metres with 0 < lo < hi, got {view_median_m!r}")
+        view_median_m = (vlo, vhi)
     try:
         seed = int(seed)
     except (TypeError, ValueError):
@@ -1642,7 +1657,8 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     out = Path(out_dir)
     tune_allocator()  # ~20 % of frame time went to page faults of fresh ray-cast buffers
     variant = (f" path={int(path_variant)}" if path_variant else "") + \
-        (f" look_around={look_around:g}" if look_around else "") + (" inset_bake" if inset_bake else "")
+        (f" look_around={look_around:g}" if look_around else "") + (" inset_bake" if inset_bake else "") + \
+        (f" view_median_m={view_median_m[0]:g}-{view_median_m[1]:g}" if view_median_m else "")
     writer = SequenceWriter(out, name=out.name, source=f"{GENERATOR} {GENERATOR_VERSION} seed={seed}{variant}",
                             rgb_ext=".jpg", jpeg_quality=95, overwrite=overwrite)
     bar = None
@@ -1656,14 +1672,15 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
                              raycaster, bool(inset_bake))
         path_rng = np.random.default_rng([seed, 1] if not path_variant else [seed, 1, int(path_variant)])
         look_rng = np.random.default_rng([seed, 3] if not path_variant else [seed, 3, int(path_variant)])
-        planner = _PathPlanner(layout, renderer, path_rng, float(fps), float(speed), float(look_around), look_rng)
+        planner = _PathPlanner(layout, renderer, path_rng, float(fps), float(speed), float(look_around), look_rng,
+                               view_median_m or VIEW_MEDIAN_M)
         poses, revisits = planner.plan_path(int(frames))
         clearance = renderer.clearance(poses[:, :3, 3])
         low = renderer.depth_lowres(poses, 32, 24)
         med = np.median(low.reshape(len(poses), -1), axis=1)
         in_range = float(np.mean((med >= VIEW_DEPTH_RANGE_M[0]) & (med <= VIEW_DEPTH_RANGE_M[1])))
         _write_scene_files(out, layout, renderer, seed, (w, h), K, fps, speed, look_around, noise, lib, tdir,
-                           revisits, clearance, med, raycaster, bool(inset_bake))
+                           revisits, clearance, med, raycaster, bool(inset_bake), view_median_m)
         t_setup = time.perf_counter() - t_start
 
         if progress:
@@ -1761,7 +1778,7 @@ def _write_mesh(out: Path, tris_t33: np.ndarray, colours_t3: np.ndarray) -> None
 
 def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, size_wh, K, fps, speed, look_around,
                        noise, lib, tdir, revisits, clearance, med, raycaster="open3d",
-                       inset_bake: bool = False) -> None:
+                       inset_bake: bool = False, view_median_m=None) -> None:
     _write_mesh(out, renderer.tris, np.array([m.mean_rgb for m in layout.materials])[renderer.tri_mat])
     info = {
         "generator": GENERATOR,
@@ -1776,6 +1793,7 @@ def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, si
         "speed": speed,
         "look_around": look_around,
         "inset_bake": inset_bake,
+        "view_median_m": list(view_median_m) if view_median_m else None,
         "noise": noise,
         "texture_source": lib.source,
         "textures_dir": str(tdir) if tdir is not None else None,

@@ -11,7 +11,7 @@ import pytest
 from edge_app.datasets import open_sequence
 from edge_app.depth_model import DepthModel
 from edge_app.hint_probe import hint_effect, probe_hints
-from edge_app.rooms_eval import parse_seeds
+from edge_app.rooms_eval import parse_seeds, parse_view_median
 
 
 def _cli(*args, timeout=600):
@@ -26,6 +26,14 @@ def test_seeds_are_checked():
             parse_seeds(bad)
 
 
+def test_view_range_is_checked():
+    assert parse_view_median("0.8,2.0") == (0.8, 2.0) and parse_view_median(None) is None
+    for bad, what in (("2,0.8", "0 < LO < HI"), ("0,2", "0 < LO < HI"), ("0.8", "LO,HI"), ("a,b", "LO,HI"),
+                      ("nan,2", "0 < LO < HI")):
+        with pytest.raises(ValueError, match=what):
+            parse_view_median(bad)
+
+
 def test_training_rooms_are_refused(tmp_path):
     """Seed 1000 is in the shipped manifest's training seeds: the command says so and renders nothing."""
     r = _cli("eval", "hints", "--rooms", "27182,1000", "--rooms-dir", str(tmp_path / "rooms"), "--quiet")
@@ -37,6 +45,11 @@ def test_training_rooms_are_refused(tmp_path):
     assert r.returncode != 0 and "--room-frames sets the rooms' length" in r.stderr
     r = _cli("eval", "hints", "--rooms", "27182", "--flat", "--quiet")
     assert r.returncode != 0 and "--flat takes one --dataset" in r.stderr
+    r = _cli("eval", "model", "--dataset", str(tmp_path), "--room-view-median", "0.8,2", "--quiet")
+    assert r.returncode != 0 and "--room-view-median sets how --rooms are rendered" in r.stderr
+    r = _cli("eval", "hints", "--rooms", "27182", "--room-view-median", "2,1", "--rooms-dir", str(tmp_path / "r"),
+             "--quiet")
+    assert r.returncode != 0 and "0 < LO < HI" in r.stderr and not (tmp_path / "r").exists()
 
 
 def _result(no_hint, correct, wrong):

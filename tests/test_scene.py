@@ -228,6 +228,39 @@ def test_look_around_legs_turn_on_the_spot():
     np.testing.assert_allclose(plain[0][0][::60, :3, 3], gen_1_0, atol=1e-5)
 
 
+def test_close_range_paths_keep_their_views_near():
+    """Path planning only: view_median_m=(0.8, 2.0) gives paths whose views' median depth lies in
+    that range (the 7-Scenes kitchen's 1.6-2.2 m), where the default paths of the same rooms look
+    further (0.6-3.5 m); the close paths stay smooth and clear of surfaces."""
+    lib = T.procedural_library()
+    near, default = [], []
+    for seed in (0, 1, 2):
+        layout = S._build_layout(np.random.default_rng([seed, 0]), lib)
+        r = S._Renderer(layout, (64, 48), S.default_K((64, 48)), np.random.default_rng([seed, 2]), True)
+        for view, out in (((0.8, 2.0), near), (S.VIEW_MEDIAN_M, default)):
+            planner = S._PathPlanner(layout, r, np.random.default_rng([seed, 1]), 10.0, 1.0, view_median_m=view)
+            poses, _ = planner.plan_path(120)
+            _check_smooth(poses, 10.0)
+            assert r.clearance(poses[:, :3, 3]).min() >= 0.3
+            med = np.median(r.depth_lowres(poses, 32, 24).reshape(len(poses), -1), axis=1)
+            out.append(med)
+    near, default = np.concatenate(near), np.concatenate(default)
+    assert np.mean((near >= 0.7) & (near <= 2.1)) >= 0.8, np.percentile(near, [10, 50, 90])
+    assert np.median(near) < np.median(default) - 0.3, (np.median(near), np.median(default))
+
+
+def test_close_range_is_recorded(tmp_path):
+    """scene.json and the sequence's source name the view range; the default writes None (the
+    1.0-1.2 paths)."""
+    import json
+    S.generate_scene(tmp_path / "a", seed=4, frames=2, size_wh=(64, 48), progress=False, view_median_m=(0.8, 2.0))
+    info = json.loads((tmp_path / "a" / "scene.json").read_text())
+    assert info["view_median_m"] == [0.8, 2.0]
+    assert "view_median_m=0.8-2" in json.loads((tmp_path / "a" / "sequence.json").read_text())["source"]
+    S.generate_scene(tmp_path / "b", seed=4, frames=2, size_wh=(64, 48), progress=False)
+    assert json.loads((tmp_path / "b" / "scene.json").read_text())["view_median_m"] is None
+
+
 def test_mesh_written_without_open3d_reads_back_in_open3d(tmp_path, monkeypatch):
     """`mesh.ply` on a machine without Open3D (the GPU lease) is written by numpy as a binary
     triangle soup; Open3D reads it back with the same vertices, triangles and colours, and
@@ -347,6 +380,10 @@ def test_noise_changes_rgb_not_depth(tmp_path):
     ({"fps": -1}, "fps"),
     ({"seed": "x"}, "seed"),
     ({"look_around": 1.5}, "look_around"),
+    ({"view_median_m": (2.0, 0.8)}, "view_median_m"),
+    ({"view_median_m": (0.8,)}, "view_median_m"),
+    ({"view_median_m": (0.0, 2.0)}, "view_median_m"),
+    ({"view_median_m": "near"}, "view_median_m"),
 ])
 def test_bad_arguments_raise(tmp_path, kw, name):
     args = {"seed": 1, "frames": 2, "size_wh": (64, 48), "progress": False}
@@ -385,7 +422,8 @@ def test_training_set_refuses_to_mix_path_kinds(tmp_path):
     for kw, text in (({"look_around": 0.25}, "look_around=0.0, asked for look_around=0.25"),
                      ({"size_wh": (96, 72)}, r"size_wh=\[64, 48\], asked for size_wh=\[96, 72\]"),
                      ({"fps": 30.0}, "fps=10.0, asked for fps=30.0"), ({"frames": 3}, "frames=2, asked for frames=3"),
-                     ({"inset_bake": True}, "inset_bake=False, asked for inset_bake=True")):
+                     ({"inset_bake": True}, "inset_bake=False, asked for inset_bake=True"),
+                     ({"view_median_m": (0.8, 2.0)}, r"view_median_m=None, asked for view_median_m=\[0.8, 2.0\]")):
         args = {"frames": 2, "size_wh": (64, 48), "fps": 10.0, **kw}
         with pytest.raises(ValueError, match="scene_01000 was rendered with " + text):
             render_scenes(tmp_path, [1000, 1001], args.pop("frames"), args.pop("size_wh"), **args, **quiet)
