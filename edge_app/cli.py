@@ -92,9 +92,11 @@ def cmd_data_convert(args) -> int:
 # ---------------------------------------------------------------- sim
 def cmd_sim_scene(args) -> int:
     from sim.scene import generate_scene
+    from .rooms_eval import parse_view_median
     stats = generate_scene(args.out, seed=args.seed, frames=args.frames, size_wh=args.size,
                            textures_dir=args.textures, speed=args.speed, noise=not args.no_noise,
-                           progress=not args.quiet, overwrite=args.overwrite, inset_bake=args.inset_bake)
+                           progress=not args.quiet, overwrite=args.overwrite, inset_bake=args.inset_bake,
+                           view_median_m=parse_view_median(args.view_median), kitchen=args.kitchen)
     print(f"rendered {stats['frames']} frames in {stats['seconds']:.1f} s "
           f"({stats['fps_rendered']:.1f} frames/s) to {args.out}")
     _write_json(args.json, stats)
@@ -282,6 +284,9 @@ def _data_options(p) -> None:
     p.add_argument("--room-view-median", default=None, metavar="LO,HI",
                    help="camera paths whose views have a median depth in LO-HI metres (e.g. 0.8,2.0: close-range "
                         "rooms, nearer the 7-Scenes kitchen's 1.6-2.2 m); default the generator's 0.6-3.5 m")
+    p.add_argument("--room-kitchen", action="store_true",
+                   help="rooms with kitchen runs along one or two walls (base cabinets, cluttered worktop, "
+                        "splashback, wall cabinets, fridge)")
 
 
 def _with_rooms(args, run):
@@ -299,8 +304,10 @@ def _with_rooms(args, run):
 
 def _rooms_only(args) -> None:
     """Refuse the rooms' own options with --dataset (they would be ignored silently)."""
-    if args.rooms is None and args.room_view_median is not None:
-        raise ValueError("--room-view-median sets how --rooms are rendered; it takes --rooms, not --dataset")
+    given = [f for f, v in (("--room-view-median", args.room_view_median is not None),
+                            ("--room-kitchen", args.room_kitchen)) if v]
+    if args.rooms is None and given:
+        raise ValueError(f"{' and '.join(given)} set how --rooms are rendered; they take --rooms, not --dataset")
 
 
 def _log(args):
@@ -326,7 +333,7 @@ def cmd_eval_model(args) -> int:
             model, seeds, root, args.modes.split(","), args.room_frames,
             progress=None if args.quiet else frame_bar, log=_log(args), hint_band_px=args.hint_band,
             refine_poses=args.refine_poses, map_scale=args.map_scale, hint_min_confidence=args.hint_min_confidence,
-            view_median_m=args.room_view_median))
+            view_median_m=args.room_view_median, kitchen=args.room_kitchen))
         print(format_rooms_modes_table(res))
         _write_json(args.json, res)
         return 0
@@ -389,7 +396,7 @@ def cmd_eval_hints(args) -> int:
         res = _with_rooms(args, lambda seeds, root: probe_rooms(
             model, seeds, root, args.wrong_scale, confs, args.room_frames,
             progress=None if args.quiet else frame_bar, log=_log(args), pose_scale=args.pose_scale,
-            view_median_m=args.room_view_median))
+            view_median_m=args.room_view_median, kitchen=args.room_kitchen))
         print(format_rooms_probe_table(res))
         _write_json(args.json, res)
         return 0
@@ -608,6 +615,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="no sensor noise on colour")
     p.add_argument("--inset-bake", action="store_true",
                    help="light baking off the edges where surfaces meet (generator 1.2; no dark creases)")
+    p.add_argument("--view-median", default=None, metavar="LO,HI",
+                   help="views whose median depth lies in LO-HI metres, e.g. 0.8,2.2 for close range "
+                        "(generator 1.3; default 0.6-3.5)")
+    p.add_argument("--kitchen", action="store_true",
+                   help="kitchen runs along one or two walls: base cabinets, cluttered worktop, splashback, "
+                        "wall cabinets, fridge (generator 1.3)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--json", default=None, help="write stats JSON here")
     p = add(sim, "replay", cmd_sim_replay, "replay a dataset through the simulated camera and "

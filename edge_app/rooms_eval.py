@@ -66,31 +66,33 @@ def check_unseen(model: DepthModel, seeds: Sequence[int]) -> None:
 
 
 def room_datasets(model: DepthModel, seeds: Sequence[int], root, frames: int = ROOM_FRAMES,
-                  log: Callable = print, view_median_m=None) -> list[Path]:
+                  log: Callable = print, view_median_m=None, kitchen: bool = False) -> list[Path]:
     """Render (or reuse, when already complete under `root`) one room per seed at the model's
     input size; returns their dataset folders in seed order. A reused room rendered with another
     frame count, size, frame rate or view range is refused (`render_scenes`: ValueError naming
     it), not scored silently. view_median_m: (lo, hi) metres, the camera paths' view range
-    (`sim.scene.generate_scene`; e.g. (0.8, 2.0) for close-range rooms); None = the default."""
+    (`sim.scene.generate_scene`; e.g. (0.8, 2.0) for close-range rooms); None = the default.
+    kitchen: the rooms also get kitchen runs along one or two walls (`generate_scene`)."""
     from sim.rooms import render_scenes
     check_unseen(model, seeds)
     if frames < 2:
         raise ValueError(f"a room needs at least 2 frames, got {frames}")
-    return render_scenes(root, seeds, frames, model.image_wh, ROOM_FPS, log=log, view_median_m=view_median_m)
+    return render_scenes(root, seeds, frames, model.image_wh, ROOM_FPS, log=log, view_median_m=view_median_m,
+                         kitchen=kitchen)
 
 
 def evaluate_rooms(model: DepthModel, seeds: Sequence[int], root, modes: Sequence[str],
                    room_frames: int = ROOM_FRAMES, progress=None, log: Callable = print,
                    hint_band_px: int = 0, refine_poses: Optional[str] = None,
                    map_scale: bool = False, hint_min_confidence: Optional[float] = None,
-                   view_median_m=None) -> dict:
+                   view_median_m=None, kitchen: bool = False) -> dict:
     """{"rooms": [{"seed", "path", "results" (as `evaluate_modes`)}], "modes", "summary": {mode:
     {"abs_rel" (mean over rooms), "change_pct" (mean over rooms of the change against no hint,
     when no-hint was run), "better" (rooms where it beat no hint)}}}."""
     from .datasets import open_sequence
     from .model_eval import evaluate_modes
     rooms = []
-    for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log, view_median_m)):
+    for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log, view_median_m, kitchen)):
         rooms.append({"seed": seed, "path": str(path),
                       "results": evaluate_modes(open_sequence(path), model, modes, progress=progress,
                                                 hint_band_px=hint_band_px, refine_poses=refine_poses, map_scale=map_scale,
@@ -138,7 +140,7 @@ def format_rooms_modes_table(res: dict) -> str:
 def probe_rooms(model: DepthModel, seeds: Sequence[int], root, wrong_scale: float = 1.25,
                 confidences: Sequence[float] = (0.05, 0.5), room_frames: int = ROOM_FRAMES,
                 progress: Optional[Callable] = None, log: Callable = print,
-                pose_scale: Optional[float] = None, view_median_m=None) -> dict:
+                pose_scale: Optional[float] = None, view_median_m=None, kitchen: bool = False) -> dict:
     """`probe_hints` on each room: {"rooms": [{"seed", "path", **probe, "effect": hint_effect}],
     "passed": {"correct_lowers": {conf: rooms}, "wrong_less_at_low": rooms}, ...}; with
     `pose_scale`, also the off-scale cases, and "passed"["hint_mends_poses"]: {conf: rooms where
@@ -146,7 +148,7 @@ def probe_rooms(model: DepthModel, seeds: Sequence[int], root, wrong_scale: floa
     from .datasets import open_sequence
     from .hint_probe import hint_effect, probe_hints
     rooms = []
-    for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log, view_median_m)):
+    for seed, path in zip(seeds, room_datasets(model, seeds, root, room_frames, log, view_median_m, kitchen)):
         p = probe_hints(open_sequence(path), model, wrong_scale, confidences, progress=progress, pose_scale=pose_scale)
         rooms.append({"seed": seed, "path": str(path), **p, "effect": hint_effect(p)})
     passed = {"correct_lowers": {c: sum(r["effect"]["correct_lowers"][c] for r in rooms) for c in confidences},

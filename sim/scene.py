@@ -407,7 +407,11 @@ class _Plan:
         return lab == k
 
 
-def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary) -> _Layout:
+def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
+                  kitchen_rng: Optional[np.random.Generator] = None) -> _Layout:
+    """The room: shell, door, furniture, clutter, lights. With `kitchen_rng` the room also gets
+    kitchen runs (`kitchen_units`), drawn from that stream alone, so that a room without them is
+    the same room draw for draw as before they existed."""
     lx, ly = (float(v) for v in rng.uniform(3.0, 8.0, 2))
     H = float(rng.uniform(2.4, 3.2))
     L = _Layout(room=(lx, ly, H))
@@ -507,6 +511,99 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary) -> _Layout:
         return None
 
     tops: list[dict] = []   # surfaces clutter can stand on: centre, size, yaw, z
+
+    def fronts(kr, c, yaw, w, d, z0, h, mat, oi):
+        """Door fronts with a small handle each across a cabinet's front (local +y)."""
+        fx = np.array([math.cos(yaw), math.sin(yaw)])
+        fy = np.array([-math.sin(yaw), math.cos(yaw)])
+        nf = max(1, int(round(w / kr.uniform(0.4, 0.6))))
+        handle = m_clut[int(kr.integers(len(m_clut)))]
+        for k in range(nf):
+            pw = w / nf - 0.01
+            pc = c + fx * (-w / 2 + (k + 0.5) * w / nf) + fy * (d / 2 + 0.008)
+            soup.box((pc[0], pc[1], z0 + h / 2), (pw, 0.016, h - 0.02), yaw, mat, oi, mats, rng=kr)
+            hc = pc + fy * 0.018
+            soup.box((hc[0], hc[1], z0 + h - 0.08), (min(0.14, 0.5 * pw), 0.02, 0.02), yaw, handle, oi, mats, rng=kr)
+
+    def kitchen_units(kr):
+        """Kitchen runs along one or two walls, as in the 7-Scenes kitchen: base cabinets with
+        door fronts and handles under a worktop (a clutter top twice as dense as others), a tiled
+        splashback, wall cabinets above it and sometimes a tall fridge beside the run."""
+        kp = _Palette(lib, kr, mats)
+        m_top = kp.new("furniture", (0.4, 1.2), 0.2, "worktop")
+        m_body, m_front = kp.pick(m_furn), kp.pick(m_furn)
+        m_splash = kp.pick(m_clut_tiled)
+        free_min = 0.30 * max((lx - 2 * CAM_CLEARANCE_PLAN_M) * (ly - 2 * CAM_CLEARANCE_PLAN_M), 0.5)
+        want, made = 1 + int(kr.random() < 0.6), 0
+        for wi in (int(v) for v in kr.permutation(4)):
+            o, t, n, wl = walls[wi]
+            if made >= want or wl < 1.7:
+                continue
+            run = float(kr.uniform(1.4, min(4.0, wl - 0.2)))
+            d, h, th = float(kr.uniform(0.55, 0.65)), float(kr.uniform(0.86, 0.92)), float(kr.uniform(0.03, 0.045))
+            yaw = math.atan2(t[1], t[0])
+            for _ in range(8):
+                sc = float(kr.uniform(run / 2 + 0.02, wl - run / 2 - 0.02))
+                if not wall_free(wi, sc - run / 2, sc + run / 2, 0.0, 2.3):
+                    continue
+                c = o + t * sc + n * (sk_d + 0.01 + d / 2)
+                wc = c + n * 0.015                                  # the worktop overhangs the fronts
+                if not plan.fits(plan.mask_rect(wc[0], wc[1], run, d + 0.03, yaw, margin=0.02)):
+                    continue
+                before = plan.occ.copy()
+                plan.occ |= plan.mask_rect(wc[0], wc[1], run, d + 0.03, yaw)
+                if plan.free_component(CAM_CLEARANCE_PLAN_M).sum() * PLAN_CELL_M ** 2 < free_min:
+                    plan.occ = before
+                    continue
+                break
+            else:
+                continue
+            made += 1
+            oi = add_obj("kitchen_run", wall=wi, center=[c[0], c[1], h / 2], size=[run, d, h], yaw=yaw)
+            hb = h - th
+            soup.box((c[0], c[1], hb / 2), (run, d, hb), yaw, m_body, oi, mats, rng=kr)
+            fronts(kr, c, yaw, run, d, 0.08, hb - 0.08, m_front, oi)
+            soup.box((wc[0], wc[1], h - th / 2), (run + 0.02, d + 0.03, th), yaw, m_top, oi, mats, bottom=True, rng=kr)
+            tops.append({"c": wc, "size": (run + 0.02, d + 0.03), "yaw": yaw, "z": h, "dense": True})
+            top_z = h + 0.6
+            z_up = h + float(kr.uniform(0.5, 0.6))
+            hu = min(float(kr.uniform(0.6, 0.8)), H - 0.05 - z_up)
+            if kr.random() < 0.75 and hu > 0.35:
+                du = float(kr.uniform(0.3, 0.36))
+                ru = run * float(kr.uniform(0.6, 1.0))
+                su = sc + float(kr.uniform(-(run - ru) / 2, (run - ru) / 2))
+                uc = o + t * su + n * (0.01 + du / 2)
+                ou = add_obj("wall_cabinet", wall=wi, center=[uc[0], uc[1], z_up + hu / 2], size=[ru, du, hu], yaw=yaw)
+                soup.box((uc[0], uc[1], z_up + hu / 2), (ru, du, hu), yaw, m_body, ou, mats, bottom=True, rng=kr)
+                fronts(kr, uc, yaw, ru, du, z_up, hu, m_front, ou)
+                top_z = z_up + hu
+            bc = o + t * sc + n * 0.006
+            ob = add_obj("splashback", wall=wi, center=[bc[0], bc[1], h + 0.3], size=[run, 0.01, 0.6], yaw=yaw)
+            soup.box((bc[0], bc[1], h + 0.25), (run, 0.01, 0.5), yaw, m_splash, ob, mats, rng=kr)
+            wall_used[wi].append((sc - run / 2, sc + run / 2, 0.0, top_z))
+            if kr.random() < 0.6:                                   # a fridge at one end of the run
+                wf, df, hf = float(kr.uniform(0.55, 0.7)), float(kr.uniform(0.6, 0.7)), float(kr.uniform(1.7, min(1.95, H - 0.2)))
+                for side in kr.permutation([-1, 1]):
+                    sf = sc + side * (run / 2 + 0.06 + wf / 2)
+                    if not (wf / 2 < sf < wl - wf / 2) or not wall_free(wi, sf - wf / 2, sf + wf / 2, 0.0, hf):
+                        continue
+                    fc = o + t * sf + n * (sk_d + 0.01 + df / 2)
+                    m = plan.mask_rect(fc[0], fc[1], wf, df, yaw)
+                    if not plan.fits(plan.mask_rect(fc[0], fc[1], wf, df, yaw, margin=0.02)):
+                        continue
+                    before = plan.occ.copy()
+                    plan.occ |= m
+                    if plan.free_component(CAM_CLEARANCE_PLAN_M).sum() * PLAN_CELL_M ** 2 < free_min:
+                        plan.occ = before
+                        continue
+                    of = add_obj("fridge", wall=wi, center=[fc[0], fc[1], hf / 2], size=[wf, df, hf], yaw=yaw)
+                    soup.box((fc[0], fc[1], hf / 2), (wf, df, hf), yaw, m_body, of, mats, rng=kr)
+                    fronts(kr, fc, yaw, wf, df, 0.02, hf - 0.04, m_front, of)
+                    wall_used[wi].append((sf - wf / 2, sf + wf / 2, 0.0, hf))
+                    break
+
+    if kitchen_rng is not None:
+        kitchen_units(kitchen_rng)
 
     n_wall_items = int(rng.integers(3, 5 + int((lx + ly) / 2.0)))
     for _ in range(n_wall_items):
@@ -700,7 +797,7 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary) -> _Layout:
 
     # --- clutter on tops and on the floor --------------------------------------------------
     for top in tops:
-        k = int(rng.integers(0, 2 + int(top["size"][0] * top["size"][1] * 6)))
+        k = int(rng.integers(0, 2 + int(top["size"][0] * top["size"][1] * (12 if top.get("dense") else 6))))
         placed: list[tuple[float, float, float]] = []
         for _ in range(k):
             _clutter_item(soup, mats, pal, rng, top, m_clut, m_clut_tiled, placed, add_obj)
@@ -1586,7 +1683,8 @@ def _pose(p: np.ndarray, forward: np.ndarray) -> np.ndarray:
 def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), textures_dir=None,
                    speed: float = 1.0, fps: float = 30.0, noise: bool = True, progress: bool = True,
                    overwrite: bool = False, path_variant: int = 0, look_around: float = 0.0,
-                   raycaster: str = "open3d", inset_bake: bool = False, view_median_m=None) -> dict:
+                   raycaster: str = "open3d", inset_bake: bool = False, view_median_m=None,
+                   kitchen: bool = False) -> dict:
     """Render one procedural room along a handheld-like camera path into `out_dir` (own
     sequence format: rgb/*.jpg quality 95, depth/*.png uint16 mm, frames.jsonl with K and
     world_T_cam), plus `mesh.ply` (the reference mesh, world frame, metres) and `scene.json`
@@ -1609,7 +1707,9 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     view_median_m (generator 1.3): (lo, hi) metres a view's median depth must lie in for the path
     planner to pick it; None = VIEW_MEDIAN_M (0.6-3.5 m, the 1.0-1.2 paths). E.g. (0.8, 2.0) gives
     close-range paths like a handheld capture along kitchen counters (7-Scenes redkitchen: median
-    depth 1.6-2.2 m), which the default paths see less of (median 1.9-3.3 m).
+    depth 1.6-2.2 m), which the default paths see less of (median 1.9-3.3 m). kitchen (1.3): the
+    room also gets kitchen runs (base cabinets under a cluttered worktop, splashback, wall
+    cabinets, a fridge) along one or two walls; the rest of the layout is drawn as without.
 
     Returns stats: frames, seconds (wall time, all included), fps_rendered (frames / seconds,
     end to end), render_fps (the frame loop only: render + write), setup_seconds, room_size_m
@@ -1658,14 +1758,16 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
     tune_allocator()  # ~20 % of frame time went to page faults of fresh ray-cast buffers
     variant = (f" path={int(path_variant)}" if path_variant else "") + \
         (f" look_around={look_around:g}" if look_around else "") + (" inset_bake" if inset_bake else "") + \
-        (f" view_median_m={view_median_m[0]:g}-{view_median_m[1]:g}" if view_median_m else "")
+        (f" view_median_m={view_median_m[0]:g}-{view_median_m[1]:g}" if view_median_m else "") + \
+        (" kitchen" if kitchen else "")
     writer = SequenceWriter(out, name=out.name, source=f"{GENERATOR} {GENERATOR_VERSION} seed={seed}{variant}",
                             rgb_ext=".jpg", jpeg_quality=95, overwrite=overwrite)
     bar = None
     try:
         tdir = default_textures_dir() if textures_dir is None else Path(textures_dir)
         lib = tex.scan_textures(tdir)
-        layout = _build_layout(np.random.default_rng([seed, 0]), lib)
+        layout = _build_layout(np.random.default_rng([seed, 0]), lib,
+                               np.random.default_rng([seed, 4]) if kitchen else None)
         K = default_K((w, h))
         renderer = _Renderer(layout, (w, h), K, np.random.default_rng([seed, 2] if not path_variant
                                                                       else [seed, 2, int(path_variant)]), noise,
@@ -1680,7 +1782,7 @@ def generate_scene(out_dir, seed: int, frames: int = 300, size_wh=(640, 480), te
         med = np.median(low.reshape(len(poses), -1), axis=1)
         in_range = float(np.mean((med >= VIEW_DEPTH_RANGE_M[0]) & (med <= VIEW_DEPTH_RANGE_M[1])))
         _write_scene_files(out, layout, renderer, seed, (w, h), K, fps, speed, look_around, noise, lib, tdir,
-                           revisits, clearance, med, raycaster, bool(inset_bake), view_median_m)
+                           revisits, clearance, med, raycaster, bool(inset_bake), view_median_m, bool(kitchen))
         t_setup = time.perf_counter() - t_start
 
         if progress:
@@ -1778,7 +1880,7 @@ def _write_mesh(out: Path, tris_t33: np.ndarray, colours_t3: np.ndarray) -> None
 
 def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, size_wh, K, fps, speed, look_around,
                        noise, lib, tdir, revisits, clearance, med, raycaster="open3d",
-                       inset_bake: bool = False, view_median_m=None) -> None:
+                       inset_bake: bool = False, view_median_m=None, kitchen: bool = False) -> None:
     _write_mesh(out, renderer.tris, np.array([m.mean_rgb for m in layout.materials])[renderer.tri_mat])
     info = {
         "generator": GENERATOR,
@@ -1794,6 +1896,7 @@ def _write_scene_files(out: Path, layout: _Layout, renderer: _Renderer, seed, si
         "look_around": look_around,
         "inset_bake": inset_bake,
         "view_median_m": list(view_median_m) if view_median_m else None,
+        "kitchen": kitchen,
         "noise": noise,
         "texture_source": lib.source,
         "textures_dir": str(tdir) if tdir is not None else None,

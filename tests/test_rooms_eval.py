@@ -46,7 +46,9 @@ def test_training_rooms_are_refused(tmp_path):
     r = _cli("eval", "hints", "--rooms", "27182", "--flat", "--quiet")
     assert r.returncode != 0 and "--flat takes one --dataset" in r.stderr
     r = _cli("eval", "model", "--dataset", str(tmp_path), "--room-view-median", "0.8,2", "--quiet")
-    assert r.returncode != 0 and "--room-view-median sets how --rooms are rendered" in r.stderr
+    assert r.returncode != 0 and "--room-view-median set how --rooms are rendered" in r.stderr
+    r = _cli("eval", "hints", "--dataset", str(tmp_path), "--room-kitchen", "--quiet")
+    assert r.returncode != 0 and "--room-kitchen set how --rooms are rendered" in r.stderr
     r = _cli("eval", "hints", "--rooms", "27182", "--room-view-median", "2,1", "--rooms-dir", str(tmp_path / "r"),
              "--quiet")
     assert r.returncode != 0 and "0 < LO < HI" in r.stderr and not (tmp_path / "r").exists()

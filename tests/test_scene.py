@@ -249,16 +249,53 @@ def test_close_range_paths_keep_their_views_near():
     assert np.median(near) < np.median(default) - 0.3, (np.median(near), np.median(default))
 
 
-def test_close_range_is_recorded(tmp_path):
-    """scene.json and the sequence's source name the view range; the default writes None (the
-    1.0-1.2 paths)."""
+def test_close_range_and_kitchen_are_recorded(tmp_path):
+    """scene.json and the sequence's source name the view range and kitchen runs; the defaults
+    write None and False (the 1.0-1.2 rooms)."""
     import json
     S.generate_scene(tmp_path / "a", seed=4, frames=2, size_wh=(64, 48), progress=False, view_median_m=(0.8, 2.0))
     info = json.loads((tmp_path / "a" / "scene.json").read_text())
     assert info["view_median_m"] == [0.8, 2.0]
     assert "view_median_m=0.8-2" in json.loads((tmp_path / "a" / "sequence.json").read_text())["source"]
     S.generate_scene(tmp_path / "b", seed=4, frames=2, size_wh=(64, 48), progress=False)
-    assert json.loads((tmp_path / "b" / "scene.json").read_text())["view_median_m"] is None
+    info = json.loads((tmp_path / "b" / "scene.json").read_text())
+    assert info["view_median_m"] is None and info["kitchen"] is False
+    S.generate_scene(tmp_path / "c", seed=4, frames=2, size_wh=(64, 48), progress=False, kitchen=True)
+    info = json.loads((tmp_path / "c" / "scene.json").read_text())
+    assert info["kitchen"] is True and any(o["kind"] == "kitchen_run" for o in info["objects"])
+    assert json.loads((tmp_path / "c" / "sequence.json").read_text())["source"].endswith(" kitchen")
+
+
+def test_kitchen_rooms_get_kitchen_runs():
+    """kitchen: one or two runs of base cabinets under a worktop against walls (in the plan, so
+    the camera keeps clear of them), each worktop a dense clutter top; the rest of the room is
+    drawn from the same stream as without (same room size, same door), and the camera still has
+    free space to move in."""
+    lib = T.procedural_library()
+    for seed in (0, 1, 2, 3):
+        plain = S._build_layout(np.random.default_rng([seed, 0]), lib)
+        kit = S._build_layout(np.random.default_rng([seed, 0]), lib, np.random.default_rng([seed, 4]))
+        assert kit.room == plain.room
+        doors = [o for o in plain.objects if o["kind"] == "door"]
+        assert [o for o in kit.objects if o["kind"] == "door"] == doors
+        runs = [o for o in kit.objects if o["kind"] == "kitchen_run"]
+        assert 1 <= len(runs) <= 2, [o["kind"] for o in kit.objects]
+        assert not any(o["kind"] == "kitchen_run" for o in plain.objects)
+        for r in runs:
+            assert 0.86 <= r["size"][2] <= 0.92 and 1.4 <= r["size"][0] <= 4.0
+            c = np.array(r["center"][:2])
+            ix, iy = int(c[0] / S.PLAN_CELL_M), int(c[1] / S.PLAN_CELL_M)
+            assert kit.plan.occ[iy, ix]                       # the camera plans around it
+        def on_worktop(o, r):
+            d = np.array(o["center"][:2]) - np.array(r["center"][:2])
+            ca, sa = math.cos(r["yaw"]), math.sin(r["yaw"])
+            u, v = ca * d[0] + sa * d[1], -sa * d[0] + ca * d[1]
+            return abs(u) <= r["size"][0] / 2 + 0.02 and abs(v) <= r["size"][1] / 2 + 0.05 \
+                and o["center"][2] >= r["size"][2] - 0.01
+        on_top = [o for o in kit.objects if o["kind"] in ("box", "cylinder", "sphere", "stack")
+                  and any(on_worktop(o, r) for r in runs)]
+        assert on_top, "no clutter on the worktops"
+        assert kit.plan.free_component(S.CAM_CLEARANCE_PLAN_M).sum() * S.PLAN_CELL_M ** 2 > 1.0
 
 
 def test_mesh_written_without_open3d_reads_back_in_open3d(tmp_path, monkeypatch):
@@ -423,7 +460,8 @@ def test_training_set_refuses_to_mix_path_kinds(tmp_path):
                      ({"size_wh": (96, 72)}, r"size_wh=\[64, 48\], asked for size_wh=\[96, 72\]"),
                      ({"fps": 30.0}, "fps=10.0, asked for fps=30.0"), ({"frames": 3}, "frames=2, asked for frames=3"),
                      ({"inset_bake": True}, "inset_bake=False, asked for inset_bake=True"),
-                     ({"view_median_m": (0.8, 2.0)}, r"view_median_m=None, asked for view_median_m=\[0.8, 2.0\]")):
+                     ({"view_median_m": (0.8, 2.0)}, r"view_median_m=None, asked for view_median_m=\[0.8, 2.0\]"),
+                     ({"kitchen": True}, "kitchen=False, asked for kitchen=True")):
         args = {"frames": 2, "size_wh": (64, 48), "fps": 10.0, **kw}
         with pytest.raises(ValueError, match="scene_01000 was rendered with " + text):
             render_scenes(tmp_path, [1000, 1001], args.pop("frames"), args.pop("size_wh"), **args, **quiet)
