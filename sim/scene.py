@@ -391,6 +391,16 @@ class _Plan:
         busy = self.occ | (self.keepout if keepout else 0)
         return not np.any(busy & m)
 
+    def occupy(self, m: np.ndarray, free_min_m2: float) -> bool:
+        """Mark cells `m` occupied unless that leaves the camera's free space (the largest region
+        with the planner's clearance) under `free_min_m2`; True when marked."""
+        before = self.occ.copy()
+        self.occ |= m
+        if self.free_component(CAM_CLEARANCE_PLAN_M).sum() * PLAN_CELL_M ** 2 < free_min_m2:
+            self.occ = before
+            return False
+        return True
+
     def clearance_m(self) -> np.ndarray:
         """Distance (metres) of every cell centre to the nearest obstacle or wall."""
         free = (1 - self.occ).astype(np.uint8)
@@ -511,6 +521,8 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
         return None
 
     tops: list[dict] = []   # surfaces clutter can stand on: centre, size, yaw, z
+    # the camera's free space (planner clearance) must keep this much area (m^2)
+    min_free_area = 0.30 * max((lx - 2 * CAM_CLEARANCE_PLAN_M) * (ly - 2 * CAM_CLEARANCE_PLAN_M), 0.5)
 
     def fronts(kr, c, yaw, w, d, z0, h, mat, oi):
         """Door fronts with a small handle each across a cabinet's front (local +y)."""
@@ -533,7 +545,6 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
         m_top = kp.new("furniture", (0.4, 1.2), 0.2, "worktop")
         m_body, m_front = kp.pick(m_furn), kp.pick(m_furn)
         m_splash = kp.pick(m_clut_tiled)
-        free_min = 0.30 * max((lx - 2 * CAM_CLEARANCE_PLAN_M) * (ly - 2 * CAM_CLEARANCE_PLAN_M), 0.5)
         want, made = 1 + int(kr.random() < 0.6), 0
         for wi in (int(v) for v in kr.permutation(4)):
             o, t, n, wl = walls[wi]
@@ -550,12 +561,8 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
                 wc = c + n * 0.015                                  # the worktop overhangs the fronts
                 if not plan.fits(plan.mask_rect(wc[0], wc[1], run, d + 0.03, yaw, margin=0.02)):
                     continue
-                before = plan.occ.copy()
-                plan.occ |= plan.mask_rect(wc[0], wc[1], run, d + 0.03, yaw)
-                if plan.free_component(CAM_CLEARANCE_PLAN_M).sum() * PLAN_CELL_M ** 2 < free_min:
-                    plan.occ = before
-                    continue
-                break
+                if plan.occupy(plan.mask_rect(wc[0], wc[1], run, d + 0.03, yaw), min_free_area):
+                    break
             else:
                 continue
             made += 1
@@ -588,13 +595,8 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
                     if not (wf / 2 < sf < wl - wf / 2) or not wall_free(wi, sf - wf / 2, sf + wf / 2, 0.0, hf):
                         continue
                     fc = o + t * sf + n * (sk_d + 0.01 + df / 2)
-                    m = plan.mask_rect(fc[0], fc[1], wf, df, yaw)
-                    if not plan.fits(plan.mask_rect(fc[0], fc[1], wf, df, yaw, margin=0.02)):
-                        continue
-                    before = plan.occ.copy()
-                    plan.occ |= m
-                    if plan.free_component(CAM_CLEARANCE_PLAN_M).sum() * PLAN_CELL_M ** 2 < free_min:
-                        plan.occ = before
+                    if not plan.fits(plan.mask_rect(fc[0], fc[1], wf, df, yaw, margin=0.02)) or \
+                            not plan.occupy(plan.mask_rect(fc[0], fc[1], wf, df, yaw), min_free_area):
                         continue
                     of = add_obj("fridge", wall=wi, center=[fc[0], fc[1], hf / 2], size=[wf, df, hf], yaw=yaw)
                     soup.box((fc[0], fc[1], hf / 2), (wf, df, hf), yaw, m_body, of, mats, rng=kr)
@@ -695,7 +697,6 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
 
     # --- free-standing furniture ----------------------------------------------------------
     area = lx * ly
-    min_free_area = 0.30 * max((lx - 2 * CAM_CLEARANCE_PLAN_M) * (ly - 2 * CAM_CLEARANCE_PLAN_M), 0.5)
 
     def try_place(mask_fn, tries=15):
         for _ in range(tries):
@@ -704,11 +705,7 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
             m_full, m_margin, extra = mask_fn(x, y)
             if m_full is None or not m_full.any() or not plan.fits(m_margin):
                 continue
-            before = plan.occ.copy()
-            plan.occ |= m_full
-            comp = plan.free_component(CAM_CLEARANCE_PLAN_M)
-            if comp.sum() * PLAN_CELL_M ** 2 < min_free_area:
-                plan.occ = before
+            if not plan.occupy(m_full, min_free_area):
                 continue
             return x, y, extra
         return None
@@ -746,10 +743,7 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
                 m_c = plan.mask_rect(cc[0], cc[1], 0.45, 0.45, ang)
                 if not plan.fits(m_c):
                     continue
-                before = plan.occ.copy()
-                plan.occ |= m_c
-                if plan.free_component(CAM_CLEARANCE_PLAN_M).sum() * PLAN_CELL_M ** 2 < min_free_area:
-                    plan.occ = before
+                if not plan.occupy(m_c, min_free_area):
                     continue
                 ci = add_obj("chair", center=[cc[0], cc[1], 0.45], size=[0.45, 0.45, 0.9], yaw=ang)
                 _chair(soup, mats, rng, cc, ang, pal.pick(m_furn), ci)
