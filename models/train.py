@@ -27,6 +27,14 @@ rooms drifted its 7-Scenes depth (README "Hint-MLP fine-tunes", "Restarts from t
 network's own no-hint depth as their hint, and they still learn that depth: a hint that only
 repeats what the cost volume says must not move the prediction (`self_hinted`).
 
+`--teacher-exact-poses` (with `--keep-no-hint` and `--pose-noise`) gives the held network the true
+source poses while the trainee sees the perturbed ones: the trainee learns to predict from poses a
+little off what the held network predicts from exact ones. Why: a rotation of 0.25 deg per frame
+on the rendered rooms' poses takes the shipped model from .084 to .124 Abs Rel, and the 7-Scenes
+keyframes the consistency check passes disagree with their poses about that much (README "Is it the
+kitchen's distance, its furniture, or its poses?"); plain pose noise without the held depth drifted
+the kitchen (run S, README "Small pose noise").
+
 `--ema DECAY` also keeps an exponential moving average of the weights (and BatchNorm statistics),
 scored at every validation beside the trained weights (`ema_*` records) and packaged with
 `models.package --weights ema`. The training itself is the same with or without it.
@@ -138,11 +146,12 @@ def forward(net: DoubleTake, b: dict, autocast: str = "none"):
                    b["hint_depth"], b["hint_conf"])
 
 
-def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float, target=None, autocast: str = "none"):
+def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float, target=None, autocast: str = "none",
+                      exact_poses: bool = False):
     """`--keep-no-hint`: the ground-truth losses on the batch's hinted samples, plus `weight` times
     the mean squared difference between the finest log depth and the teacher's on its samples
-    without a hint (the teacher sees the same augmented input; `target`: that log depth when
-    `self_hinted` has already made it)."""
+    without a hint (the teacher sees the same augmented input, with the true source poses where
+    `exact_poses`; `target`: that log depth when `self_hinted` has already made it)."""
     none = torch.as_tensor(b["hint_kind"], device=outs[-1].device) == HINT_NONE
     loss, parts = outs[-1].new_zeros(()), {}
     if (~none).any():
@@ -152,17 +161,21 @@ def held_no_hint_loss(outs, b: dict, teacher: DoubleTake, weight: float, target=
     keep = outs[-1].new_zeros(())
     if none.any():
         if target is None:
-            target = teacher_no_hint(teacher, b, none, autocast)
+            target = teacher_no_hint(teacher, b, none, autocast, exact_poses)
         keep = ((outs[-1][none] - target) ** 2).mean()
     parts["keep"] = float(keep.detach())
     return loss + weight * keep, parts
 
 
 @torch.no_grad()
-def teacher_no_hint(teacher: DoubleTake, b: dict, none: torch.Tensor, autocast: str = "none") -> torch.Tensor:
+def teacher_no_hint(teacher: DoubleTake, b: dict, none: torch.Tensor, autocast: str = "none",
+                    exact_poses: bool = False) -> torch.Tensor:
     """The teacher's finest log depth on the batch's samples `none` (a mask), without a hint
-    (in the trainee's `autocast`, so that both start equal)."""
-    sub = {k: (v[none] if torch.is_tensor(v) and v.shape[:1] == none.shape else v) for k, v in b.items()}
+    (in the trainee's `autocast`, so that both start equal). exact_poses (`--teacher-exact-poses`):
+    the teacher is given the true source poses, not the perturbed ones the trainee sees, so that
+    the trainee learns to predict from poses a little off what the teacher predicts from exact ones."""
+    sub = {k: (v[none] if torch.is_tensor(v) and v.shape[:1] == none.shape else v) for k, v in b.items()
+           if not (exact_poses and k == "world_T_src_in")}
     sub["hint_depth"], sub["hint_conf"] = torch.zeros_like(sub["hint_depth"]), torch.zeros_like(sub["hint_conf"])
     return forward(teacher, sub, autocast)[-1]
 
@@ -170,7 +183,8 @@ def teacher_no_hint(teacher: DoubleTake, b: dict, none: torch.Tensor, autocast: 
 SELF_HINT_CONF = (0.02, 0.6)    # confidence range of `--self-hints` (training hints: median 0.04-0.09, p95 0.4-0.5)
 
 
-def self_hinted(b: dict, teacher: DoubleTake, share: float, rng: np.random.Generator, autocast: str = "none"):
+def self_hinted(b: dict, teacher: DoubleTake, share: float, rng: np.random.Generator, autocast: str = "none",
+                exact_poses: bool = False):
     """`--self-hints`: (the batch with `share` of its no-hint samples given the teacher's own no-hint
     depth as their hint, at one confidence per sample log-uniform in `SELF_HINT_CONF`; the
     teacher's no-hint log depth of all no-hint samples, their target in `held_no_hint_loss`, or
@@ -181,7 +195,7 @@ def self_hinted(b: dict, teacher: DoubleTake, share: float, rng: np.random.Gener
     none = torch.as_tensor(b["hint_kind"], device=b["gt"].device) == HINT_NONE
     if not none.any():
         return b, None
-    target = teacher_no_hint(teacher, b, none, autocast)
+    target = teacher_no_hint(teacher, b, none, autocast, exact_poses)
     pick = torch.from_numpy(rng.random(int(none.sum())) < share).to(none.device)
     if pick.any():
         b = dict(b)
@@ -394,6 +408,10 @@ def main(argv=None) -> int:
                     help="with --keep-no-hint: give that share of the no-hint samples the teacher's own no-hint "
                          "depth as a hint (confidence log-uniform in 0.02-0.6), still learning that same depth: "
                          "a hint that repeats the prediction must not move it; 0 = off (self_hinted)")
+    ap.add_argument("--teacher-exact-poses", action="store_true",
+                    help="with --keep-no-hint and --pose-noise: the held network sees the true source poses, the "
+                         "trainee the perturbed ones, so the trainee learns to predict from poses a little off what "
+                         "the held network predicts from exact ones (teacher_no_hint)")
     ap.add_argument("--log-every", type=int, default=25)
     ap.add_argument("--ckpt-minutes", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = all cores)")
@@ -432,6 +450,9 @@ def main(argv=None) -> int:
         raise SystemExit(f"--self-hints: a share in [0, 1], got {a.self_hints}")
     if a.self_hints and not a.keep_no_hint:
         raise SystemExit("--self-hints needs --keep-no-hint (its target is the held network's no-hint depth)")
+    if a.teacher_exact_poses and not (a.keep_no_hint and a.pose_noise):
+        raise SystemExit("--teacher-exact-poses needs --keep-no-hint and --pose-noise (it gives the held network "
+                         "the poses the trainee's are perturbed from)")
     if a.hints_from is not None and not a.hints_from.is_dir():
         raise SystemExit(f"--hints-from: {a.hints_from} is not a run folder")
     if not 0.0 <= a.ema < 1.0:
@@ -657,13 +678,14 @@ def main(argv=None) -> int:
             target = None
             if a.self_hints:
                 b, target = self_hinted(b, teacher, a.self_hints, np.random.default_rng([a.seed, state["step"]]),
-                                        a.autocast)
+                                        a.autocast, a.teacher_exact_poses)
             outs = forward(net, b, a.autocast)
             if teacher is None:
                 loss, parts = total_loss(outs[::-1], b["gt"], b["K_out"], b["world_T_cur"], b["src_gt"],
                                          b["world_T_src"])
             else:
-                loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint, target, a.autocast)
+                loss, parts = held_no_hint_loss(outs, b, teacher, a.keep_no_hint, target, a.autocast,
+                                                a.teacher_exact_poses)
                 if a.self_hints:        # logged, so that a run shows its self-hinted share
                     none = torch.as_tensor(b["hint_kind"]) == HINT_NONE
                     parts["self_hinted"] = float((b["hint_conf"].flatten(1).amax(1).cpu() > 0)[none].float().sum()) / a.batch

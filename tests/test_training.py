@@ -365,6 +365,8 @@ def test_hint_mlp_fine_tune_moves_only_the_hint_mlp(synth_root, tmp_path):
         main(base + ["--steps", "6", "--hint-mix", "0.5,0.5"])
     with pytest.raises(SystemExit, match="--truth-hints"):
         main(base + ["--steps", "6", "--truth-hints", "1.5"])
+    with pytest.raises(SystemExit, match="--teacher-exact-poses needs --keep-no-hint and --pose-noise"):
+        main(base + ["--steps", "6", "--teacher-exact-poses", "--pose-noise", "0.25,0.005"])
     with pytest.raises(SystemExit, match="--hint-from"):
         main(["--data", str(synth_root), "--out", str(tmp_path / "fresh"), "--steps", "1", "--train-only", "hint-mlp"])
 
@@ -395,6 +397,33 @@ def test_held_no_hint_loss_takes_the_teacher_where_there_is_no_hint_and_the_trut
     assert parts["keep"] == pytest.approx(float(want_keep), rel=1e-4)
     assert float(loss.detach()) == pytest.approx(float(want_gt.detach()) + 3.0 * float(want_keep), rel=1e-4)
     assert parts["log_l1"] == pytest.approx(want_parts["log_l1"], rel=1e-4)
+
+
+def test_teacher_exact_poses_hold_the_depth_of_the_true_poses(synth_root):
+    """`--teacher-exact-poses`: where the trainee is given perturbed source poses, the held
+    network's target is its depth from the true ones (and not from the perturbed ones)."""
+    from models.data import perturb_pose
+    from models.network import CONFIGS, DoubleTake
+    from models.train import forward, teacher_no_hint
+    seq = load_sequence(synth_root / "scene_01000")
+    b = torch.utils.data.default_collate([TrainSet([seq], 4, augment=False)[i] for i in (0, 5)])
+    rng = np.random.default_rng(0)
+    b["world_T_src_in"] = torch.from_numpy(np.stack([np.stack([perturb_pose(rng, T, 2.0, 0.02) for T in Ts])
+                                                     for Ts in b["world_T_src"].numpy().astype(np.float64)]
+                                                    ).astype(np.float32))
+    torch.manual_seed(0)
+    teacher = DoubleTake(CONFIGS["edge"]).eval()
+    none = torch.tensor([True, False])
+    exact = teacher_no_hint(teacher, b, none, exact_poses=True)
+    given = teacher_no_hint(teacher, b, none)
+    first = {k: (v[:1] if torch.is_tensor(v) else v) for k, v in b.items()}
+    with torch.no_grad():
+        want_true = forward(teacher, {k: v for k, v in first.items() if k != "world_T_src_in"})[-1]
+        want_given = forward(teacher, first)[-1]
+    torch.testing.assert_close(exact, want_true)
+    torch.testing.assert_close(given, want_given)
+    # an untrained network reacts little to its poses, but well above float rounding
+    assert float((exact - given).abs().max()) > 1e-5
 
 
 def test_self_hints_give_no_hint_samples_the_teachers_depth_as_hint_and_keep_their_target(synth_root, tmp_path):
