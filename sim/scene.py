@@ -68,7 +68,7 @@ from . import textures as tex
 GENERATOR = "edge-app-procedural-room"
 GENERATOR_VERSION = "1.3"  # 1.1: look-around legs (look_around = 0 gives the 1.0 paths);
 #                            1.2: inset light baking (inset_bake = False gives the 1.0/1.1 images);
-#                            1.3: view_median_m (None gives the 1.0-1.2 paths)
+#                            1.3: view_median_m and kitchen (None / False give the 1.0-1.2 rooms)
 
 BAKE_LIFT_M = 4e-3             # light-baking rays start this far off the surface (and, inset, inward)
 TILE = 512                     # texture tile size (level 0 of the mip pyramid)
