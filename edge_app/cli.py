@@ -49,6 +49,25 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _view_range(text: str) -> tuple[float, float]:
+    """--view-median / --room-view-median: 'LO,HI' metres (`rooms_eval.parse_view_median`)."""
+    from .rooms_eval import parse_view_median
+    try:
+        return parse_view_median(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _room_kind_options(p, prefix: str, rooms: str) -> None:
+    """The generator-1.3 options of a room's kind: `--{prefix}view-median LO,HI` and `--{prefix}kitchen`."""
+    p.add_argument(f"--{prefix}view-median", type=_view_range, default=None, metavar="LO,HI",
+                   help=f"{rooms} whose camera views have a median depth in LO-HI metres (e.g. 0.8,2.0: close range, "
+                        "nearer the 7-Scenes kitchen's 1.6-2.2 m); default the generator's 0.6-3.5 m")
+    p.add_argument(f"--{prefix}kitchen", action="store_true",
+                   help=f"{rooms} with kitchen runs along one or two walls (base cabinets, cluttered worktop, "
+                        "splashback, wall cabinets, fridge)")
+
+
 def _write_json(path: str | None, obj: dict) -> None:
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -92,11 +111,10 @@ def cmd_data_convert(args) -> int:
 # ---------------------------------------------------------------- sim
 def cmd_sim_scene(args) -> int:
     from sim.scene import generate_scene
-    from .rooms_eval import parse_view_median
     stats = generate_scene(args.out, seed=args.seed, frames=args.frames, size_wh=args.size,
                            textures_dir=args.textures, speed=args.speed, noise=not args.no_noise,
                            progress=not args.quiet, overwrite=args.overwrite, inset_bake=args.inset_bake,
-                           view_median_m=parse_view_median(args.view_median), kitchen=args.kitchen)
+                           view_median_m=args.view_median, kitchen=args.kitchen)
     print(f"rendered {stats['frames']} frames in {stats['seconds']:.1f} s "
           f"({stats['fps_rendered']:.1f} frames/s) to {args.out}")
     _write_json(args.json, stats)
@@ -281,21 +299,15 @@ def _data_options(p) -> None:
     p.add_argument("--rooms-dir", default=None,
                    help="keep the rendered rooms here and reuse them (default: a temporary folder)")
     p.add_argument("--room-frames", type=int, default=ROOM_FRAMES, help="frames per room")
-    p.add_argument("--room-view-median", default=None, metavar="LO,HI",
-                   help="camera paths whose views have a median depth in LO-HI metres (e.g. 0.8,2.0: close-range "
-                        "rooms, nearer the 7-Scenes kitchen's 1.6-2.2 m); default the generator's 0.6-3.5 m")
-    p.add_argument("--room-kitchen", action="store_true",
-                   help="rooms with kitchen runs along one or two walls (base cabinets, cluttered worktop, "
-                        "splashback, wall cabinets, fridge)")
+    _room_kind_options(p, "room-", "rooms")
 
 
 def _with_rooms(args, run):
     """Call run(seeds, root) with the parsed --rooms seeds and the rooms folder (a temporary one
     unless --rooms-dir)."""
     import tempfile
-    from .rooms_eval import parse_seeds, parse_view_median
+    from .rooms_eval import parse_seeds
     seeds = parse_seeds(args.rooms)
-    args.room_view_median = parse_view_median(args.room_view_median)
     if args.rooms_dir:
         return run(seeds, Path(args.rooms_dir))
     with tempfile.TemporaryDirectory(prefix="rooms-") as tmp:
@@ -615,12 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-noise", action="store_true", help="no sensor noise on colour")
     p.add_argument("--inset-bake", action="store_true",
                    help="light baking off the edges where surfaces meet (generator 1.2; no dark creases)")
-    p.add_argument("--view-median", default=None, metavar="LO,HI",
-                   help="views whose median depth lies in LO-HI metres, e.g. 0.8,2.2 for close range "
-                        "(generator 1.3; default 0.6-3.5)")
-    p.add_argument("--kitchen", action="store_true",
-                   help="kitchen runs along one or two walls: base cabinets, cluttered worktop, splashback, "
-                        "wall cabinets, fridge (generator 1.3)")
+    _room_kind_options(p, "", "a room (generator 1.3)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--json", default=None, help="write stats JSON here")
     p = add(sim, "replay", cmd_sim_replay, "replay a dataset through the simulated camera and "

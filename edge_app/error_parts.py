@@ -33,7 +33,8 @@ def _box(x: np.ndarray, k: int) -> np.ndarray:
 def frame_error_parts(gt_hw: np.ndarray, pred_hw: np.ndarray, rgb_hw3: Optional[np.ndarray] = None,
                       min_depth: float = 0.5, max_depth: float = 10.0) -> Optional[dict]:
     """Sums of one frame (metres; its pixels scored as `depth_metrics` scores them,
-    `metrics.scored_pixels`): {"pixels", "abs_rel_sum", "scaled_abs_rel_sum", "scale", "log_abs_sum", "log_low_sum", "parts": {name: [pixels, abs_rel_sum]}}; None without a valid
+    `metrics.scored_pixels`): {"pixels", "abs_rel_sum", "scaled_abs_rel_sum", "scale",
+    "log_abs_sum", "log_low_sum", "parts": {name: [pixels, abs_rel_sum]}}; None without a valid
     ground-truth pixel. Image parts need `rgb_hw3` (the frame's image, any size)."""
     gt, p, valid, _ = scored_pixels(gt_hw, pred_hw, min_depth, max_depth)
     n = int(valid.sum())

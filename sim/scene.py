@@ -589,7 +589,8 @@ def _build_layout(rng: np.random.Generator, lib: tex.TextureLibrary,
             soup.box((bc[0], bc[1], h + 0.25), (run, 0.01, 0.5), yaw, m_splash, ob, mats, rng=kr)
             wall_used[wi].append((sc - run / 2, sc + run / 2, 0.0, top_z))
             if kr.random() < 0.6:                                   # a fridge at one end of the run
-                wf, df, hf = float(kr.uniform(0.55, 0.7)), float(kr.uniform(0.6, 0.7)), float(kr.uniform(1.7, min(1.95, H - 0.2)))
+                wf, df = float(kr.uniform(0.55, 0.7)), float(kr.uniform(0.6, 0.7))
+                hf = float(kr.uniform(1.7, min(1.95, H - 0.2)))
                 for side in kr.permutation([-1, 1]):
                     sf = sc + side * (run / 2 + 0.06 + wf / 2)
                     if not (wf / 2 < sf < wl - wf / 2) or not wall_free(wi, sf - wf / 2, sf + wf / 2, 0.0, hf):
